@@ -91,7 +91,7 @@ class FixedPeriodLoop:
         stopwatch: Callable[[], float] = time.perf_counter,
     ) -> None:
         if not (period_s > 0.0 and np.isfinite(period_s)):
-            raise ConfigError("loop.period_s", f"must be a positive number of seconds: {period_s!r}")
+            raise ConfigError("loop.period_s", f"must be > 0 s: {period_s!r}")
         if overrun_fault_streak < 1:
             raise ConfigError("loop.overrun_fault_streak", "must be >= 1")
         if stats_window < 2:

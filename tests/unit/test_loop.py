@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 
 from asmcd.clock import VirtualClock
@@ -49,7 +51,7 @@ def test_overrun_skips_missed_ticks_without_catch_up_burst() -> None:
     assert loop.overruns == 1 and loop.skipped_ticks == 2
     # no two cycles closer than one period: no burst
     wakes = [t[2] for t in body.ticks]
-    assert min(b - a for a, b in zip(wakes, wakes[1:], strict=False)) >= 0.01 - 1e-12
+    assert min(b - a for a, b in itertools.pairwise(wakes)) >= 0.01 - 1e-12
 
 
 def test_cycle_ending_exactly_on_next_deadline_is_not_an_overrun() -> None:
