@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping
 
@@ -185,7 +186,7 @@ def test_stop_decelerates_to_rest_then_holds() -> None:
         if bench.axis.state is AxisState.HOLDING:
             break
     assert bench.axis.state is AxisState.HOLDING
-    assert all(b <= a + 1e-12 for a, b in zip(speeds, speeds[1:], strict=False))
+    assert all(b <= a + 1e-12 for a, b in itertools.pairwise(speeds))
     assert bench.axis.x_d_m < 0.5
 
 
