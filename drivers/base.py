@@ -140,6 +140,13 @@ class Valve(_Device):
     def safe(self, now_s: float) -> None:
         """Put the valve in its safe state now (spool centred / HOLD); non-blocking."""
 
+    def reset_fault(self, now_s: float) -> None:
+        """Acknowledge a device fault (CiA 408: rising edge of control-word bit 3).
+
+        Non-blocking; the status word shows the outcome on a later poll.
+        """
+        raise DriverError(f"{type(self).__name__} cannot reset device faults")
+
     @abstractmethod
     def poll(self, now_s: float) -> ValveStatus:
         """Consume received frames without blocking; supervise timeouts; return status."""
