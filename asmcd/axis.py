@@ -237,6 +237,8 @@ class Axis:
         self._hold_m = float("nan")
         self._speed_ratio = 1.0 / limits.max_speed_m_per_s
         self._enabled_at_s = 0.0
+        self._estimate_m = float("nan")
+        self._estimate_stamp_s = 0.0
         self.events: deque[dict[str, Any]] = deque(maxlen=10_000)
         """Transitions, move ends and faults not yet drained (rare; bounded)."""
 
@@ -302,13 +304,20 @@ class Axis:
         if fresh and sample.seq != self._last_seq:
             self._last_seq = sample.seq
             try:
-                self.position_m, self.velocity_m_per_s = self.estimator.update(
-                    sample.position_m, sample.stamp_s)
+                x_m, v_m_per_s = self.estimator.update(sample.position_m, sample.stamp_s)
             except ControlError:
                 fresh = False
             else:
-                if not (math.isfinite(self.position_m) and math.isfinite(self.velocity_m_per_s)):
+                if math.isfinite(x_m) and math.isfinite(v_m_per_s):
+                    self._estimate_m, self.velocity_m_per_s = x_m, v_m_per_s
+                    self._estimate_stamp_s = sample.stamp_s
+                else:
                     fresh = False
+        if fresh:
+            # the sample was latched at stamp_s (a serial readout answers a period late):
+            # extrapolate the estimate to the control instant
+            self.position_m = (self._estimate_m
+                               + self.velocity_m_per_s * (now_s - self._estimate_stamp_s))
         self._bad_samples = 0 if fresh else self._bad_samples + 1
         self._last_sample_ok = fresh
         self._last_sample_status = sample.status if not sample.ok else (
