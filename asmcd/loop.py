@@ -49,6 +49,8 @@ class Tick:
     missed_before: int = 0
     overrun_streak: int = 0
     overrun_fault: bool = False
+    last_exec_s: float = 0.0
+    """Execution time of the previous cycle's body (this one's is not known yet)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,7 +156,7 @@ class FixedPeriodLoop:
             previous_wake_s = wake_s
             began = stopwatch()
             keep_going = self.body(tick)
-            exec_buf[slot] = stopwatch() - began
+            tick.last_exec_s = exec_buf[slot] = stopwatch() - began
             self.cycles += 1
             if not keep_going:
                 break
