@@ -1,0 +1,297 @@
+"""Scenarios: what one simulated experiment runs, read strictly from TOML.
+
+A scenario names the controller (kind, period, preset, gain overrides), the plant
+(model, computation delay, rig-parameter overrides by section) and the reference:
+either ``[[moves]]`` (a :class:`~asmcd.trajectory.Program` from
+``start_position_m``) or one ``[reference]`` table (``kind = "sine"``). Every value
+is checked when the file is read; an unknown key or a bad value is a
+:class:`~asmcd.errors.ConfigError` naming the dotted key
+(``moves[2].average_speed_m_per_s: must be > 0``), array indices counting from 0.
+Rig overrides are validated against the rig parameters right away
+(``plant.valve.overlap_fraction``); controller gain keys are passed to
+``make_controller``, which names any it does not know.
+
+Built-in scenarios ship as package data in ``asmcd/scenarios/NAME.toml``;
+:func:`load_scenario` takes a built-in name or a path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from asmcd.errors import ConfigError
+from asmcd.sim.params import RigParams, load_rig_params, prefixed
+from asmcd.tables import Table, load_toml
+from asmcd.trajectory import Move, Program, Reference, SineReference
+
+CONTROLLER_KINDS = ("asmc", "pid")
+PLANT_MODELS = ("hydraulic", "paper")
+REFERENCE_KINDS = ("sine",)
+
+GainValue = float | tuple[float, ...]
+RigOverrides = Mapping[str, Mapping[str, Any]]
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """``[controller]``: ``preset=None`` means the tuned preset nearest ``period_s``."""
+
+    kind: str = "asmc"
+    period_s: float = 0.001
+    preset: str | None = None
+    overrides: Mapping[str, GainValue] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """``[plant]``: ``overrides`` has the rig-reference shape (section -> key -> value)."""
+
+    model: str = "hydraulic"
+    computation_delay: bool = False
+    overrides: RigOverrides = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SineSpec:
+    """``[reference]`` with ``kind = "sine"``; see :class:`~asmcd.trajectory.SineReference`."""
+
+    center_m: float
+    amplitude_m: float
+    frequency_hz: float
+    duration_s: float
+    ramp_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One experiment. Exactly one of ``moves`` (non-empty) and ``reference`` is set."""
+
+    name: str
+    seed: int
+    start_position_m: float
+    controller: ControllerSpec
+    plant: PlantSpec
+    moves: tuple[Move, ...] = ()
+    reference: SineSpec | None = None
+    description: str = ""
+    source: str = ""
+
+    def trajectory(self) -> Reference:
+        """The reference the controller tracks, starting at ``t = 0``."""
+        if self.reference is not None:
+            r = self.reference
+            return SineReference(r.center_m, r.amplitude_m, r.frequency_hz, r.duration_s,
+                                 r.ramp_s)
+        return Program(self.start_position_m, self.moves)
+
+    def with_changes(
+        self,
+        *,
+        controller_kind: str | None = None,
+        preset: str | None = None,
+        period_s: float | None = None,
+        computation_delay: bool | None = None,
+        rig_overrides: RigOverrides | None = None,
+        known_presets: tuple[str, ...] | None = None,
+    ) -> Scenario:
+        """The scenario with command-line changes applied (``None`` keeps a setting).
+
+        Switching the controller kind drops the gain overrides (they belong to the
+        other kind) and keeps the scenario's preset only if it is in
+        ``known_presets`` (the new kind's presets); otherwise the preset becomes
+        ``None``, i.e. the new kind's tuned preset nearest the period.
+        ``rig_overrides`` are layered over the scenario's own, key by key.
+        """
+        ctrl = self.controller
+        if controller_kind is not None and controller_kind != ctrl.kind:
+            _check_choice("controller.kind", controller_kind, CONTROLLER_KINDS)
+            keep = ctrl.preset is not None and known_presets is not None \
+                and ctrl.preset in known_presets
+            ctrl = ControllerSpec(controller_kind, ctrl.period_s,
+                                  ctrl.preset if keep else None, {})
+        if period_s is not None:
+            if not period_s > 0.0 or period_s != period_s:
+                raise ConfigError("controller.period_s", f"must be > 0, got {period_s!r}")
+            ctrl = dataclasses.replace(ctrl, period_s=float(period_s))
+        if preset is not None:
+            ctrl = dataclasses.replace(ctrl, preset=preset)
+        plant = self.plant
+        if computation_delay is not None:
+            plant = dataclasses.replace(plant, computation_delay=computation_delay)
+        if rig_overrides:
+            plant = dataclasses.replace(
+                plant, overrides=merge_rig_overrides(plant.overrides, rig_overrides))
+        return dataclasses.replace(self, controller=ctrl, plant=plant)
+
+
+def _check_choice(key: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ConfigError(key, f"must be one of {list(choices)}, got {value!r}")
+
+
+def merge_rig_overrides(base: RigOverrides, layer: RigOverrides) -> dict[str, dict[str, Any]]:
+    """``base`` with ``layer``'s keys laid over it, section by section."""
+    merged = {section: dict(keys) for section, keys in base.items()}
+    for section, keys in layer.items():
+        merged.setdefault(section, {}).update(keys)
+    return merged
+
+
+def rig_params(overrides: RigOverrides, prefix: str = "plant") -> RigParams:
+    """The reference rig with ``overrides``; errors named under ``prefix``."""
+    try:
+        return load_rig_params(overrides)
+    except ConfigError as err:
+        raise prefixed(prefix, err) from err
+
+
+def check_within_stroke(scenario: Scenario, stroke_m: float) -> None:
+    """Reject a reference that leaves the cylinder's stroke ``[0, stroke_m]``."""
+    def check(key: str, position_m: float) -> None:
+        if not 0.0 <= position_m <= stroke_m:
+            raise ConfigError(key, f"{position_m:g} m is outside the stroke [0, {stroke_m:g}] m")
+
+    check("start_position_m", scenario.start_position_m)
+    for i, move in enumerate(scenario.moves):
+        check(f"moves[{i}].to_m", move.to_m)
+    if scenario.reference is not None:
+        r = scenario.reference
+        check("reference.amplitude_m", r.center_m - r.amplitude_m)
+        check("reference.amplitude_m", r.center_m + r.amplitude_m)
+
+
+def _gain(table: Table, name: str) -> GainValue:
+    """A gain override: a number, or a non-empty list of numbers (a diagonal)."""
+    value = table.raw(name)
+    if not isinstance(value, list):
+        return Table({name: value}, table.path).number(name)
+    if not value:
+        raise ConfigError(table.key(name), "must not be an empty list")
+    items = {f"{name}[{i}]": item for i, item in enumerate(value)}
+    element = Table(items, table.path)
+    return tuple(element.number(item_key) for item_key in items)
+
+
+def _controller(table: Table) -> ControllerSpec:
+    kind = table.text("kind", "asmc", choices=CONTROLLER_KINDS)
+    period_s = table.positive("period_s")
+    preset = table.optional_text("preset")
+    gains = {name: _gain(table, name) for name in list(table.rest())}
+    table.finish()
+    return ControllerSpec(kind, period_s, preset, gains)
+
+
+def _plant(table: Table) -> PlantSpec:
+    model = table.text("model", "hydraulic", choices=PLANT_MODELS)
+    delay = table.flag("computation_delay", False)
+    overrides = table.rest()
+    rig_params(overrides, table.path)
+    table.finish()
+    return PlantSpec(model, delay, overrides)
+
+
+def _move(table: Table) -> Move:
+    to_m = table.number("to_m")
+    duration_s = table.number("duration_s") if "duration_s" in table else None
+    speed = (table.number("average_speed_m_per_s")
+             if "average_speed_m_per_s" in table else None)
+    profile = table.text("profile", "cubic")
+    dwell_s = table.number("dwell_s", 0.0)
+    table.finish()
+    try:
+        return Move(to_m=to_m, duration_s=duration_s, average_speed_m_per_s=speed,
+                    profile=profile, dwell_s=dwell_s)
+    except ConfigError as err:
+        raise prefixed(table.path, err) from err
+
+
+def _reference(table: Table) -> SineSpec:
+    table.text("kind", choices=REFERENCE_KINDS)
+    spec = SineSpec(
+        center_m=table.number("center_m"),
+        amplitude_m=table.number("amplitude_m"),
+        frequency_hz=table.number("frequency_hz"),
+        duration_s=table.number("duration_s"),
+        ramp_s=table.number("ramp_s") if "ramp_s" in table else None,
+    )
+    table.finish()
+    return spec
+
+
+def parse_scenario(data: Mapping[str, Any], *, default_name: str = "scenario",
+                   source: str = "") -> Scenario:
+    """Validate a parsed TOML document into a :class:`Scenario`."""
+    top = Table(data)
+    name = top.text("name", default_name)
+    description = top.text("description", "")
+    seed = top.integer("seed", 0, min=0)
+    controller = _controller(top.table("controller", required=True))
+    plant = _plant(top.table("plant"))
+    has_moves, has_reference = "moves" in top, "reference" in top
+    if has_moves == has_reference:
+        raise ConfigError("moves", "give either [[moves]] or a [reference] table"
+                          + (", not both" if has_moves else ""))
+    moves: tuple[Move, ...] = ()
+    reference: SineSpec | None = None
+    if has_moves:
+        moves = tuple(_move(t) for t in top.tables("moves"))
+        if not moves:
+            raise ConfigError("moves", "at least one move is needed")
+        start_m = top.number("start_position_m")
+    else:
+        reference = _reference(top.table("reference"))
+        start_m = top.number("start_position_m", reference.center_m)
+    top.finish()
+    scenario = Scenario(name=name, seed=seed, start_position_m=start_m, controller=controller,
+                        plant=plant, moves=moves, reference=reference,
+                        description=description, source=source)
+    scenario.trajectory()  # reference-level checks (ramp fits, speeds give finite times)
+    check_within_stroke(scenario, rig_params(plant.overrides).cylinder.stroke_m)
+    return scenario
+
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped in ``asmcd/scenarios``, sorted."""
+    folder = resources.files("asmcd").joinpath("scenarios")
+    return sorted(p.name.removesuffix(".toml") for p in folder.iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A built-in scenario by name, or a scenario file by path."""
+    text = str(name_or_path)
+    if text in builtin_names():
+        resource = resources.files("asmcd").joinpath("scenarios", f"{text}.toml")
+        try:
+            data = tomllib.loads(resource.read_text(encoding="utf-8"))
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError("scenario", f"built-in {text}: invalid TOML: {err}") from err
+        return _parsed(data, text, f"built-in:{text}")
+    path = Path(text)
+    if path.suffix != ".toml" and not path.exists():
+        raise ConfigError("scenario", f"unknown scenario {text!r}; built-in: "
+                                      f"{', '.join(builtin_names())} (or a path to a .toml file)")
+    return _parsed(load_toml(path, "scenario"), path.stem, str(path))
+
+
+def _parsed(data: Mapping[str, Any], default_name: str, source: str) -> Scenario:
+    try:
+        return parse_scenario(data, default_name=default_name, source=source)
+    except ConfigError as err:
+        raise ConfigError(err.key, f"{err.reason} (in {source})") from err
+
+
+def load_rig_overrides(path: str | Path) -> dict[str, dict[str, Any]]:
+    """A ``--plant`` file: any subset of the rig-reference keys, checked like a scenario's."""
+    data = load_toml(path, "plant")
+    try:
+        load_rig_params(data)
+    except ConfigError as err:
+        raise ConfigError(err.key, f"{err.reason} (in {path})") from err
+    return {str(section): dict(keys) for section, keys in data.items()}
