@@ -77,7 +77,7 @@ class PidController:
         ff_v = self._ff1 * v_d_m_per_s
         ff_a = self._ff2 * a_d_m_per_s2
         u_unsat = self._bias + ff_v + ff_a + p + i + d
-        if u_unsat - u_unsat != 0.0:
+        if (u_unsat - u_unsat) + (e - e) != 0.0:
             raise ControlError(
                 f"PID command is not finite (u={u_unsat!r}) from x_d={x_d_m!r}, "
                 f"v_d={v_d_m_per_s!r}, a_d={a_d_m_per_s2!r}, x={position_m!r}, "
