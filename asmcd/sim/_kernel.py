@@ -11,10 +11,12 @@ pressures p_A, p_B [Pa, absolute], spool position x_s [-1..1], spool velocity
 [1/s]. The parameter vector (``P_*``) is packed by
 :func:`asmcd.sim.hydraulic.pack_params`.
 
-Integrator: classical fixed-step RK4 with the input held (ZOH) over the call,
-followed after every step by two projections that keep the state physical: the
-spool is stopped at its travel limits (x_s in [-1, 1], outward velocity zeroed)
-and the chamber pressures are held at or above the cavitation floor.
+Integrator: classical fixed-step RK4 with the input held (ZOH) over the call, a
+step split into finer RK4 steps while the friction transient near v = 0 is
+active (see :func:`advance` and :mod:`asmcd.sim.hydraulic`), each step followed
+by two projections that keep the state physical: the spool is stopped at its
+travel limits (x_s in [-1, 1], outward velocity zeroed) and the chamber pressures
+are held at or above the cavitation floor.
 """
 
 from __future__ import annotations
@@ -87,7 +89,10 @@ P_VISCOUS = 25
 P_LOAD = 26         # constant external force opposing extension [N]
 P_P_FLOOR = 27      # cavitation floor [Pa absolute]
 P_V_MIN = 28        # smallest chamber volume the model admits [m^3]
-N_PARAMS = 29
+P_REFINE_V = 29     # |v| below which a step is refined [m/s]
+P_N_FINE = 30       # steps a refined step is split into
+P_REFINE_DV = 31    # ... unless the Euler velocity change per step is below this [m/s]
+N_PARAMS = 32
 
 SQRT_2E = math.sqrt(2.0 * math.e)
 
@@ -205,16 +210,56 @@ def rhs(
     return v, dv, dpa, dpb, vs, dvs
 
 
+@_jitable
+def rk4_step(
+    x: float, v: float, pa: float, pb: float, xs: float, vs: float, u: float, h: float,
+    a1: float, b1: float, c1: float, d1: float, e1: float, f1: float, prm: FloatArray,
+) -> tuple[float, float, float, float, float, float]:
+    """One classical RK4 step of length ``h`` from the state, given its derivative (k1)."""
+    h2 = 0.5 * h
+    h6 = h / 6.0
+    a2, b2, c2, d2, e2, f2 = rhs(x + h2 * a1, v + h2 * b1, pa + h2 * c1, pb + h2 * d1,
+                                 xs + h2 * e1, vs + h2 * f1, u, prm)
+    a3, b3, c3, d3, e3, f3 = rhs(x + h2 * a2, v + h2 * b2, pa + h2 * c2, pb + h2 * d2,
+                                 xs + h2 * e2, vs + h2 * f2, u, prm)
+    a4, b4, c4, d4, e4, f4 = rhs(x + h * a3, v + h * b3, pa + h * c3, pb + h * d3,
+                                 xs + h * e3, vs + h * f3, u, prm)
+    x += h6 * (a1 + 2.0 * (a2 + a3) + a4)
+    v += h6 * (b1 + 2.0 * (b2 + b3) + b4)
+    pa += h6 * (c1 + 2.0 * (c2 + c3) + c4)
+    pb += h6 * (d1 + 2.0 * (d2 + d3) + d4)
+    xs += h6 * (e1 + 2.0 * (e2 + e3) + e4)
+    vs += h6 * (f1 + 2.0 * (f2 + f3) + f4)
+    floor = prm[P_P_FLOOR]
+    if pa < floor:
+        pa = floor
+    if pb < floor:
+        pb = floor
+    if xs > 1.0:
+        xs = 1.0
+        if vs > 0.0:
+            vs = 0.0
+    elif xs < -1.0:
+        xs = -1.0
+        if vs < 0.0:
+            vs = 0.0
+    return x, v, pa, pb, xs, vs
+
+
 def advance(state: FloatArray, prm: FloatArray, u: float, duration_s: float, n_sub: int) -> int:
     """Integrate ``state`` in place over ``duration_s`` in ``n_sub`` RK4 steps, input held.
 
+    A step whose velocity starts or is predicted (Euler, from k1) to end within
+    ``P_REFINE_V`` of zero, or to change sign, is split into ``P_N_FINE`` steps:
+    there the tanh Coulomb term is stiff and its transient needs the finer step.
     Returns 0, or 1 if the state became non-finite (the caller raises). ``prm`` may
     be a list of floats on the Python backend (indexing a list is faster there).
     """
     h = duration_s / n_sub
-    h2 = 0.5 * h
-    h6 = h / 6.0
-    floor = prm[P_P_FLOOR]
+    refine_v = prm[P_REFINE_V]
+    refine_dv = prm[P_REFINE_DV]
+    n_fine = int(prm[P_N_FINE])
+    h_fine = h / n_fine
     x = float(state[S_X])
     v = float(state[S_V])
     pa = float(state[S_PA])
@@ -223,30 +268,18 @@ def advance(state: FloatArray, prm: FloatArray, u: float, duration_s: float, n_s
     vs = float(state[S_VS])
     for _ in range(n_sub):
         a1, b1, c1, d1, e1, f1 = rhs(x, v, pa, pb, xs, vs, u, prm)
-        a2, b2, c2, d2, e2, f2 = rhs(x + h2 * a1, v + h2 * b1, pa + h2 * c1, pb + h2 * d1,
-                                     xs + h2 * e1, vs + h2 * f1, u, prm)
-        a3, b3, c3, d3, e3, f3 = rhs(x + h2 * a2, v + h2 * b2, pa + h2 * c2, pb + h2 * d2,
-                                     xs + h2 * e2, vs + h2 * f2, u, prm)
-        a4, b4, c4, d4, e4, f4 = rhs(x + h * a3, v + h * b3, pa + h * c3, pb + h * d3,
-                                     xs + h * e3, vs + h * f3, u, prm)
-        x += h6 * (a1 + 2.0 * (a2 + a3) + a4)
-        v += h6 * (b1 + 2.0 * (b2 + b3) + b4)
-        pa += h6 * (c1 + 2.0 * (c2 + c3) + c4)
-        pb += h6 * (d1 + 2.0 * (d2 + d3) + d4)
-        xs += h6 * (e1 + 2.0 * (e2 + e3) + e4)
-        vs += h6 * (f1 + 2.0 * (f2 + f3) + f4)
-        if pa < floor:
-            pa = floor
-        if pb < floor:
-            pb = floor
-        if xs > 1.0:
-            xs = 1.0
-            if vs > 0.0:
-                vs = 0.0
-        elif xs < -1.0:
-            xs = -1.0
-            if vs < 0.0:
-                vs = 0.0
+        v_end = v + h * b1
+        if (abs(v) >= refine_v and abs(v_end) >= refine_v and (v > 0.0) == (v_end > 0.0)) or (
+                abs(h * b1) < refine_dv):
+            x, v, pa, pb, xs, vs = rk4_step(x, v, pa, pb, xs, vs, u, h,
+                                            a1, b1, c1, d1, e1, f1, prm)
+        else:
+            x, v, pa, pb, xs, vs = rk4_step(x, v, pa, pb, xs, vs, u, h_fine,
+                                            a1, b1, c1, d1, e1, f1, prm)
+            for _ in range(n_fine - 1):
+                a1, b1, c1, d1, e1, f1 = rhs(x, v, pa, pb, xs, vs, u, prm)
+                x, v, pa, pb, xs, vs = rk4_step(x, v, pa, pb, xs, vs, u, h_fine,
+                                                a1, b1, c1, d1, e1, f1, prm)
     state[S_X] = x
     state[S_V] = v
     state[S_PA] = pa

@@ -29,8 +29,18 @@ limit is 2.785) for the stiffest linearised rates, which for the reference rig
 are the tanh Coulomb term at v = 0 (F_c/v_coul/m = 2.0e4 1/s), the end-stop
 contact, the oil column at the cap end (~640 rad/s), the laminar orifice
 conductance at full opening and the spool (377 rad/s). With the reference rig
-the 0.1 ms default stands: 10 substeps per 1 ms period. Halving the step changes
-a 2.5 s move by less than 0.05 um in position (tests/unit/test_plant_hydraulic.py).
+the 0.1 ms default stands: 10 substeps per 1 ms period.
+
+Stable is not accurate near v = 0: there h lambda ~ 2 for the tanh term, and a
+velocity reversal or a breakaway at 0.1 ms steps was off by ~0.5 um after 2.5 s.
+So a substep is split into :data:`N_FINE` RK4 steps when the velocity is within
+:data:`REFINE_VELOCITY_FACTOR` x v_coul of zero (or is predicted to be, or to cross
+zero, by the Euler step from k1) *and* is changing by more than
+:data:`REFINE_DV_FACTOR` x v_coul in the step: the friction transient is then
+resolved, and a rod at rest or creeping (the stiff mode decayed) costs no extra.
+Step halving then changes 2.5 s trajectories (spool pulses with reversals;
+a P loop in stick-slip) by < 0.03 um in position (tests/unit/test_plant_hydraulic.py
+asserts < 0.1 um).
 
 Reset state, "holding equilibrium": rod at rest at the given position, spool at
 the centre, and the chamber pressures a closed position loop holds a rod at with
@@ -70,11 +80,20 @@ CAVITATION_FLOOR_PA = 1.0e3
 
 DEFAULT_MAX_STEP_S = 1.0e-4
 RK4_STEP_BOUND = 2.5
+REFINE_VELOCITY_FACTOR = 4.0
+N_FINE = 4
+REFINE_DV_FACTOR = 0.02
 BACKENDS = ("numba", "python")
 
 
-def pack_params(params: RigParams, load_force_n: float = 0.0) -> k.FloatArray:
-    """The kernel's parameter vector (indices ``_kernel.P_*``)."""
+def pack_params(
+    params: RigParams,
+    load_force_n: float = 0.0,
+    refine_velocity_factor: float = REFINE_VELOCITY_FACTOR,
+    n_fine: int = N_FINE,
+    refine_dv_factor: float = REFINE_DV_FACTOR,
+) -> k.FloatArray:
+    """The kernel's parameter vector (indices ``_kernel.P_*``); ``n_fine=1``: no refinement."""
     cyl, fl, va, fr = params.cylinder, params.fluid, params.valve, params.friction
     prm = np.zeros(k.N_PARAMS, dtype=np.float64)
     prm[k.P_AREA_A] = cyl.area_a_m2
@@ -106,6 +125,9 @@ def pack_params(params: RigParams, load_force_n: float = 0.0) -> k.FloatArray:
     prm[k.P_LOAD] = load_force_n
     prm[k.P_P_FLOOR] = CAVITATION_FLOOR_PA
     prm[k.P_V_MIN] = 1.0e-3 * min(cyl.dead_volume_a_m3, cyl.dead_volume_b_m3)
+    prm[k.P_REFINE_V] = refine_velocity_factor * fr.coulomb_velocity_m_per_s
+    prm[k.P_N_FINE] = n_fine
+    prm[k.P_REFINE_DV] = refine_dv_factor * fr.coulomb_velocity_m_per_s
     return prm
 
 
