@@ -6,7 +6,7 @@ Per cycle ``k`` at ``t_k = k T`` (``T`` the controller period)::
     x, v       = estimator.update(measured, t_k)
     x_d, v_d, a_d = reference.sample(t_k)
     u_k        = controller.update(x_d, v_d, a_d, x, v)
-    io.actuate(u_k, or u_(k-1) with computation_delay)   the valve holds it for T
+    io.actuate(u_k (or u_(k-1) with computation_delay), T)   held for one period
 
 The command computed at ``k`` is applied at ``k`` (the controller's computation
 takes no time), or with ``computation_delay`` from ``k + 1``: one period late, as
@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import time
 from array import array
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -71,23 +72,23 @@ class CycleIo(Protocol):
         """The position reading the controller gets this cycle (m)."""
         ...
 
-    def actuate(self, u: float) -> None:
-        """Apply command ``u`` and let one period of (virtual) time pass."""
+    def actuate(self, u: float, duration_s: float) -> None:
+        """Apply command ``u`` and let ``duration_s`` (one period) of virtual time pass."""
         ...
 
 
 class DirectIo:
-    """Plant and controller joined directly, no device protocols."""
+    """Plant and controller joined directly, no device protocols.
+
+    ``measure`` and ``actuate`` are the plant's own bound methods: no extra call
+    layer on the hot path.
+    """
 
     name = "direct"
 
-    def __init__(self, plant: Plant, period_s: float) -> None:
-        self._plant = plant
-        self._period_s = period_s
-        self.measure = plant.measured_position_m
-
-    def actuate(self, u: float) -> None:
-        self._plant.advance(u, self._period_s)
+    def __init__(self, plant: Plant) -> None:
+        self.measure: Callable[[], float] = plant.measured_position_m
+        self.actuate: Callable[[float, float], None] = plant.advance
 
 
 @dataclass
@@ -177,7 +178,7 @@ def run_rig(rig: SimRig, *, telemetry: bool = False, io: CycleIo | None = None) 
     controller = rig.controller
     estimator = rig.estimator
     reference = rig.reference
-    cycle_io: CycleIo = DirectIo(plant, period_s) if io is None else io
+    cycle_io: CycleIo = DirectIo(plant) if io is None else io
     n = max(1, math.ceil(reference.duration_s / period_s - 1e-9))
     delay = scenario.plant.computation_delay
 
@@ -220,10 +221,10 @@ def run_rig(rig: SimRig, *, telemetry: bool = False, io: CycleIo | None = None) 
             u_out[k] = u
             saturated[k] = controller.saturated
             if delay:
-                actuate(pending_u)
+                actuate(pending_u, period_s)
                 pending_u = u
             else:
-                actuate(u)
+                actuate(u, period_s)
     else:
         for k in range(n):
             t_s = k * period_s
@@ -248,7 +249,7 @@ def run_rig(rig: SimRig, *, telemetry: bool = False, io: CycleIo | None = None) 
             applied = pending_u if delay else u
             u_applied[k] = applied
             pending_u = u
-            actuate(applied)
+            actuate(applied, period_s)
     end_x_true = plant.position_m
     wall_time_s = time.perf_counter() - started
 
