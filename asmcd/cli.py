@@ -196,6 +196,6 @@ def _compare_row(row: dict[str, Any]) -> str:
     cells = []
     for name in ("max_abs_error_m", "rms_error_m", "final_abs_error_m"):
         cells.append(f"{a[name] * 1e6:14.1f} {p[name] * 1e6:9.1f}")
-    ratios = " ".join(f"{r[name]:5.2f}" for name in
+    ratios = " ".join(f"{r[name]:5.3g}" for name in
                       ("max_abs_error_m", "rms_error_m", "final_abs_error_m"))
     return f"{row['scenario']:20s} {row['plant']:8s} {' '.join(cells)}  {ratios}"

@@ -49,7 +49,7 @@ from asmcd.sim.metrics import (
     segment_metrics,
     tracking_metrics,
 )
-from asmcd.sim.params import RigParams
+from asmcd.sim.params import RigParams, prefixed
 from asmcd.sim.plant import Plant, make_plant
 from asmcd.sim.scenario import (
     RigOverrides,
@@ -158,7 +158,11 @@ def build_rig(scenario: Scenario) -> SimRig:
     ctrl = scenario.controller
     preset = resolve_preset(ctrl.kind, ctrl.period_s, ctrl.preset)
     controller = make_controller(ctrl.kind, ctrl.period_s, preset.name, ctrl.overrides)
-    plant = make_plant(scenario.plant.model, params, scenario.seed)
+    try:
+        plant = make_plant(scenario.plant.model, params, scenario.seed,
+                           **scenario.plant.options)
+    except ConfigError as err:
+        raise prefixed("plant", err) from err
     estimator = VelocityEstimator(ctrl.period_s, params.encoder.resolution_m)
     return SimRig(scenario, params, plant, controller, estimator, scenario.trajectory(),
                   preset.name)
@@ -357,8 +361,14 @@ class Comparison:
 
 
 def with_controller(scenario: Scenario, kind: str) -> Scenario:
-    """``scenario`` run by the other controller kind (its preset kept only if that kind has it)."""
-    return scenario.with_changes(controller_kind=kind, known_presets=tuple(preset_names(kind)))
+    """``scenario`` run by controller ``kind``; a preset of the same name is kept if it has one.
+
+    (``paper-300mm`` names the ASMC preset ``paper``; the PID has none of that name
+    and runs its tuned preset nearest the period.)
+    """
+    preset = scenario.controller.preset
+    keep = preset is not None and preset in preset_names(kind)
+    return scenario.with_changes(controller_kind=kind, preset=preset if keep else None)
 
 
 def compare(scenario: Scenario, *, changed_plant: bool = False,

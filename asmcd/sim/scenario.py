@@ -1,7 +1,8 @@
 """Scenarios: what one simulated experiment runs, read strictly from TOML.
 
 A scenario names the controller (kind, period, preset, gain overrides), the plant
-(model, computation delay, rig-parameter overrides by section) and the reference:
+(model, computation delay, model options, rig-parameter overrides by section) and
+the reference:
 either ``[[moves]]`` (a :class:`~asmcd.trajectory.Program` from
 ``start_position_m``) or one ``[reference]`` table (``kind = "sine"``). Every value
 is checked when the file is read; an unknown key or a bad value is a
@@ -25,16 +26,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from asmcd.control import KINDS as CONTROLLER_KINDS
+from asmcd.control import make_controller
 from asmcd.errors import ConfigError
 from asmcd.sim.params import RigParams, load_rig_params, prefixed
+from asmcd.sim.plant import PLANT_MODELS
 from asmcd.tables import Table, load_toml
 from asmcd.trajectory import Move, Program, Reference, SineReference
 
-CONTROLLER_KINDS = ("asmc", "pid")
-PLANT_MODELS = ("hydraulic", "paper")
 REFERENCE_KINDS = ("sine",)
 
-GainValue = float | tuple[float, ...]
 RigOverrides = Mapping[str, Mapping[str, Any]]
 
 
@@ -45,16 +46,22 @@ class ControllerSpec:
     kind: str = "asmc"
     period_s: float = 0.001
     preset: str | None = None
-    overrides: Mapping[str, GainValue] = field(default_factory=dict)
+    overrides: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
 class PlantSpec:
-    """``[plant]``: ``overrides`` has the rig-reference shape (section -> key -> value)."""
+    """``[plant]``: ``overrides`` has the rig-reference shape (section -> key -> value).
+
+    ``options`` are the other plain keys of ``[plant]``, passed to ``make_plant``
+    (``load_force_n``, ``max_step_s``, ``backend``, ``ideal``...), which checks them
+    when the rig is built.
+    """
 
     model: str = "hydraulic"
     computation_delay: bool = False
     overrides: RigOverrides = field(default_factory=dict)
+    options: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -98,27 +105,22 @@ class Scenario:
         period_s: float | None = None,
         computation_delay: bool | None = None,
         rig_overrides: RigOverrides | None = None,
-        known_presets: tuple[str, ...] | None = None,
     ) -> Scenario:
         """The scenario with command-line changes applied (``None`` keeps a setting).
 
-        Switching the controller kind drops the gain overrides (they belong to the
-        other kind) and keeps the scenario's preset only if it is in
-        ``known_presets`` (the new kind's presets); otherwise the preset becomes
-        ``None``, i.e. the new kind's tuned preset nearest the period.
-        ``rig_overrides`` are layered over the scenario's own, key by key.
+        Switching the controller kind drops the gain overrides and the preset (they
+        belong to the other kind): the new kind runs ``preset``, or its tuned preset
+        nearest the period. ``rig_overrides`` are laid over the scenario's own, key
+        by key. Values are checked when the rig is built.
         """
         ctrl = self.controller
         if controller_kind is not None and controller_kind != ctrl.kind:
-            _check_choice("controller.kind", controller_kind, CONTROLLER_KINDS)
-            keep = ctrl.preset is not None and known_presets is not None \
-                and ctrl.preset in known_presets
-            ctrl = ControllerSpec(controller_kind, ctrl.period_s,
-                                  ctrl.preset if keep else None, {})
+            if controller_kind not in CONTROLLER_KINDS:
+                raise ConfigError("controller.kind", f"must be one of {list(CONTROLLER_KINDS)}, "
+                                                     f"got {controller_kind!r}")
+            ctrl = ControllerSpec(controller_kind, ctrl.period_s, None, {})
         if period_s is not None:
-            if not period_s > 0.0 or period_s != period_s:
-                raise ConfigError("controller.period_s", f"must be > 0, got {period_s!r}")
-            ctrl = dataclasses.replace(ctrl, period_s=float(period_s))
+            ctrl = dataclasses.replace(ctrl, period_s=period_s)
         if preset is not None:
             ctrl = dataclasses.replace(ctrl, preset=preset)
         plant = self.plant
@@ -128,11 +130,6 @@ class Scenario:
             plant = dataclasses.replace(
                 plant, overrides=merge_rig_overrides(plant.overrides, rig_overrides))
         return dataclasses.replace(self, controller=ctrl, plant=plant)
-
-
-def _check_choice(key: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ConfigError(key, f"must be one of {list(choices)}, got {value!r}")
 
 
 def merge_rig_overrides(base: RigOverrides, layer: RigOverrides) -> dict[str, dict[str, Any]]:
@@ -162,38 +159,29 @@ def check_within_stroke(scenario: Scenario, stroke_m: float) -> None:
         check(f"moves[{i}].to_m", move.to_m)
     if scenario.reference is not None:
         r = scenario.reference
-        check("reference.amplitude_m", r.center_m - r.amplitude_m)
-        check("reference.amplitude_m", r.center_m + r.amplitude_m)
-
-
-def _gain(table: Table, name: str) -> GainValue:
-    """A gain override: a number, or a non-empty list of numbers (a diagonal)."""
-    value = table.raw(name)
-    if not isinstance(value, list):
-        return Table({name: value}, table.path).number(name)
-    if not value:
-        raise ConfigError(table.key(name), "must not be an empty list")
-    items = {f"{name}[{i}]": item for i, item in enumerate(value)}
-    element = Table(items, table.path)
-    return tuple(element.number(item_key) for item_key in items)
+        for extreme_m in (r.center_m - r.amplitude_m, r.center_m + r.amplitude_m):
+            check("reference.amplitude_m", extreme_m)
 
 
 def _controller(table: Table) -> ControllerSpec:
     kind = table.text("kind", "asmc", choices=CONTROLLER_KINDS)
     period_s = table.positive("period_s")
     preset = table.optional_text("preset")
-    gains = {name: _gain(table, name) for name in list(table.rest())}
+    spec = ControllerSpec(kind, period_s, preset, table.rest())
     table.finish()
-    return ControllerSpec(kind, period_s, preset, gains)
+    make_controller(kind, period_s, preset, spec.overrides)  # names any bad gain or preset
+    return spec
 
 
 def _plant(table: Table) -> PlantSpec:
     model = table.text("model", "hydraulic", choices=PLANT_MODELS)
     delay = table.flag("computation_delay", False)
-    overrides = table.rest()
+    rest = table.rest()
+    overrides = {k: v for k, v in rest.items() if isinstance(v, Mapping)}
+    options = {k: v for k, v in rest.items() if not isinstance(v, Mapping)}
     rig_params(overrides, table.path)
     table.finish()
-    return PlantSpec(model, delay, overrides)
+    return PlantSpec(model, delay, overrides, options)
 
 
 def _move(table: Table) -> Move:

@@ -101,6 +101,16 @@ def test_controller_period_and_plant_options_override_the_scenario(
     assert changed["rms_error_m"] != base["rms_error_m"]
 
 
+def test_plant_options_reach_the_plant(short: Path, tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    loaded = tmp_path / "loaded.toml"
+    loaded.write_text(SHORT.replace('model = "hydraulic"', 'model = "hydraulic"\n'
+                                                           'load_force_n = 5000.0'))
+    base = _json(capsys, "--scenario", str(short), "--controller", "pid")
+    heavy = _json(capsys, "--scenario", str(loaded), "--controller", "pid")
+    assert heavy["rms_error_m"] != base["rms_error_m"]
+
+
 def test_preset_option_selects_the_gain_set(short: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     data = _json(capsys, "--scenario", str(short), "--preset", "tuned-100ms")
@@ -149,6 +159,7 @@ def test_compare_runs_both_controllers_nominal_and_on_the_changed_plant(
     (["--scenario", "{short}", "--preset", "fastest"], "controller.preset"),
     (["--scenario", "{short}", "--plant", "{bad_plant}"], "cylinder.mass_kg"),
     (["--scenario", "{bad_scenario}"], "moves[0].average_speed_m_per_s: must be > 0"),
+    (["--scenario", "{bad_option}"], "plant.flux"),
     (["--compare", "--controller", "pid"], "--controller"),
     ([], "--scenario"),
 ])
@@ -159,7 +170,10 @@ def test_errors_are_one_line_on_stderr_with_exit_code_2(
     bad_plant.write_text("[cylinder]\nmass_kg = 3.0\n")
     bad_scenario = tmp_path / "bad.toml"
     bad_scenario.write_text(SHORT.replace("duration_s = 1.0", "average_speed_m_per_s = 0.0"))
-    names = {"short": str(short), "bad_plant": str(bad_plant), "bad_scenario": str(bad_scenario)}
+    bad_option = tmp_path / "bad-option.toml"
+    bad_option.write_text(SHORT.replace('model = "hydraulic"', 'model = "hydraulic"\nflux = 1'))
+    names = {"short": str(short), "bad_plant": str(bad_plant), "bad_scenario": str(bad_scenario),
+             "bad_option": str(bad_option)}
     assert main(["sim", *(a.format(**names) for a in argv)]) == 2
     captured = capsys.readouterr()
     assert captured.out == ""

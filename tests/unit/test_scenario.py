@@ -80,10 +80,16 @@ def test_defaults_fill_optional_keys() -> None:
     assert scenario.moves[0].profile == "cubic" and scenario.moves[0].dwell_s == 0.0
 
 
-def test_gain_overrides_pass_through_as_numbers_or_lists() -> None:
-    scenario = parse_scenario(_with("controller.gamma", [0.034, 0.0068],
+def test_gain_overrides_pass_through_to_the_controller() -> None:
+    scenario = parse_scenario(_with("controller.desired_compensation", True,
                                     _with("controller.k_d", 3)))
-    assert scenario.controller.overrides == {"k_d": 3.0, "gamma": (0.034, 0.0068)}
+    assert scenario.controller.overrides == {"k_d": 3, "desired_compensation": True}
+
+
+def test_plain_plant_keys_are_model_options_and_tables_are_rig_sections() -> None:
+    scenario = parse_scenario(_with("plant.load_force_n", 500.0))
+    assert scenario.plant.options == {"load_force_n": 500.0}
+    assert scenario.plant.overrides == {"valve": {"overlap_fraction": 0.005}}
 
 
 def test_sine_reference_starts_at_its_center_by_default() -> None:
@@ -123,10 +129,11 @@ def test_sine_reference_starts_at_its_center_by_default() -> None:
     ("controller.period_s", 0.0, "controller.period_s"),
     ("controller.period_s", math.inf, "controller.period_s"),
     ("controller.preset", 1, "controller.preset"),
+    ("controller.preset", "fastest", "controller.preset"),
     ("controller.k_d", "high", "controller.k_d"),
     ("controller.k_d", math.nan, "controller.k_d"),
-    ("controller.gamma", [], "controller.gamma"),
-    ("controller.gamma", [0.1, "x"], "controller.gamma[1]"),
+    ("controller.k_d", -1.0, "controller.k_d"),
+    ("controller.gain", 1.0, "controller.gain"),
     ("plant.model", "linear", "plant.model"),
     ("plant.computation_delay", 1, "plant.computation_delay"),
     ("plant.valve.overlap_fraction", -0.1, "plant.valve.overlap_fraction"),
@@ -251,11 +258,11 @@ def _scenario() -> Scenario:
 
 
 @pytest.mark.parametrize(("change", "check"), [
-    (lambda s: s.with_changes(controller_kind="pid", known_presets=("tuned-1ms",)),
+    (lambda s: s.with_changes(controller_kind="pid"),
      lambda s: (s.controller.kind, s.controller.preset, dict(s.controller.overrides))
      == ("pid", None, {})),
-    (lambda s: s.with_changes(controller_kind="pid", known_presets=("paper",)),
-     lambda s: s.controller.preset == "paper"),
+    (lambda s: s.with_changes(controller_kind="pid", preset="tuned-1ms"),
+     lambda s: s.controller.preset == "tuned-1ms"),
     (lambda s: s.with_changes(preset="tuned-1ms", period_s=0.001),
      lambda s: (s.controller.preset, s.controller.period_s, s.controller.overrides["k_d"])
      == ("tuned-1ms", 0.001, 2.0)),

@@ -10,8 +10,8 @@ import pytest
 
 from asmcd.estimate import VelocityEstimator
 from asmcd.sim.params import load_rig_params
-from asmcd.sim.runner import SimRig, changed_plant_overrides, run_rig
-from asmcd.sim.scenario import parse_scenario
+from asmcd.sim.runner import SimRig, changed_plant_overrides, run_rig, with_controller
+from asmcd.sim.scenario import load_scenario, parse_scenario
 
 PERIOD_S = 0.01
 
@@ -187,3 +187,11 @@ def test_changed_plant_scales_mass_and_friction_and_sets_the_valve_null() -> Non
     assert changed["friction"]["coulomb_pos_n"] == 2.0 * base.coulomb_pos_n
     assert changed["friction"]["breakaway_neg_n"] == 2.0 * base.breakaway_neg_n
     assert changed["valve"] == {"overlap_fraction": 0.005, "null_bias_fraction": 0.002}
+
+
+def test_switching_controller_kind_keeps_a_preset_only_if_that_kind_has_it() -> None:
+    paper = load_scenario("paper-300mm")                 # ASMC preset "paper"
+    assert with_controller(paper, "pid").controller.preset is None
+    tuned = load_scenario("paper-300mm-1khz")            # "tuned-1ms" exists for both
+    assert with_controller(tuned, "pid").controller.preset == "tuned-1ms"
+    assert with_controller(tuned, "asmc") == tuned
