@@ -186,3 +186,10 @@ def test_list_names_every_builtin(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sim", "--list"]) == 0
     names = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
     assert "paper-300mm" in names and "deadband-300mm" in names and len(names) == 9
+
+
+def test_a_builtin_scenario_runs_by_name(capsys: pytest.CaptureFixture[str]) -> None:
+    data = _json(capsys, "--scenario", "paper-100mm", "--controller", "pid")
+    assert (data["scenario"], data["period_s"], data["cycles"]) == ("paper-100mm", 0.1, 650)
+    assert data["preset"] == "tuned-100ms"   # the PID has no "paper" preset
+    assert [m["to_m"] for m in data["moves"]] == [0.15]
