@@ -219,7 +219,7 @@ class _PtyPort:
 def _decimals_of(resolution_mm: float) -> int:
     for decimals in range(1, 9):
         scaled = resolution_mm * 10**decimals
-        if abs(scaled - round(scaled)) < 1e-6 * max(1.0, scaled):
+        if round(scaled) >= 1 and abs(scaled - round(scaled)) < 1e-6 * scaled:
             return decimals
     raise DriverError(f"display resolution {resolution_mm!r} mm needs more than 8 decimals")
 
@@ -318,6 +318,10 @@ class NdReadoutEmulator:
     def slave_name(self) -> str | None:
         """The pty slave's device name (``/dev/pts/N``), when that is the transport."""
         return self._port.slave_name if isinstance(self._port, _PtyPort) else None
+
+    def fileno(self) -> int | None:
+        """The pty master fd, for a caller's own select loop; None in-process."""
+        return self._port.master if isinstance(self._port, _PtyPort) else None
 
     def _require_no_port(self) -> None:
         if self._port is not None:

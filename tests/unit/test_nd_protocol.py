@@ -1,4 +1,4 @@
-"""The ND-readout frame format, checked against frames written by hand from the manual's field list."""
+"""The ND-readout frame format, against frames written by hand from the manual's field list."""
 
 from __future__ import annotations
 
