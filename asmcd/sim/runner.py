@@ -59,9 +59,6 @@ from asmcd.sim.scenario import (
 )
 from asmcd.trajectory import Reference
 
-TELEMETRY_ESTIMATES = ("m_hat", "d_hat", "fc_pos_hat", "fc_neg_hat")
-"""The adaptive estimates recorded per cycle in telemetry (ASMC only)."""
-
 
 class CycleIo(Protocol):
     """How one cycle reaches the plant: read the encoder, apply a command for a period."""
@@ -191,69 +188,47 @@ def run_rig(rig: SimRig, *, telemetry: bool = False, io: CycleIo | None = None) 
     estimator.reset(plant.measured_position_m())
 
     zeros = bytes(8 * n)
-    x_true = array("d", zeros)
-    x_d = array("d", zeros)
-    u_out = array("d", zeros)
+    x_true, v_true, x_meas, x_est, v_est, x_d, v_d, a_d, u_out, u_applied = (
+        array("d", zeros) for _ in range(10))
     saturated = array("b", bytes(n))
-    if telemetry:
-        v_d = array("d", zeros)
-        a_d = array("d", zeros)
-        x_meas = array("d", zeros)
-        x_est = array("d", zeros)
-        v_est = array("d", zeros)
-        v_true = array("d", zeros)
-        u_applied = array("d", zeros)
-        estimates = {name: array("d", zeros) for name in TELEMETRY_ESTIMATES
-                     if name in controller.params()}
+    estimate_names = tuple(controller.params()) if telemetry else ()
+    estimates = tuple(array("d", zeros) for _ in estimate_names)
 
     measure = cycle_io.measure
     actuate = cycle_io.actuate
     est_update = estimator.update
     ref_sample = reference.sample
     ctrl_update = controller.update
+    ctrl_params = controller.params
     pending_u = 0.0
 
     started = time.perf_counter()
-    if not telemetry:
-        for k in range(n):
-            t_s = k * period_s
-            x, v = est_update(measure(), t_s)
-            xd, vd, ad = ref_sample(t_s)
-            u = ctrl_update(xd, vd, ad, x, v)
-            x_true[k] = plant.position_m
-            x_d[k] = xd
-            u_out[k] = u
-            saturated[k] = controller.saturated
-            if delay:
-                actuate(pending_u, period_s)
-                pending_u = u
-            else:
-                actuate(u, period_s)
-    else:
-        for k in range(n):
-            t_s = k * period_s
-            measured = measure()
-            x, v = est_update(measured, t_s)
-            xd, vd, ad = ref_sample(t_s)
-            u = ctrl_update(xd, vd, ad, x, v)
-            x_true[k] = plant.position_m
-            v_true[k] = plant.velocity_m_per_s
-            x_d[k] = xd
-            v_d[k] = vd
-            a_d[k] = ad
-            x_meas[k] = measured
-            x_est[k] = x
-            v_est[k] = v
-            u_out[k] = u
-            saturated[k] = controller.saturated
-            if estimates:
-                for name, value in controller.params().items():
-                    if name in estimates:
-                        estimates[name][k] = value
-            applied = pending_u if delay else u
-            u_applied[k] = applied
+    for k in range(n):
+        t_s = k * period_s
+        measured = measure()
+        x, v = est_update(measured, t_s)
+        xd, vd, ad = ref_sample(t_s)
+        u = ctrl_update(xd, vd, ad, x, v)
+        x_true[k] = plant.position_m
+        v_true[k] = plant.velocity_m_per_s
+        x_meas[k] = measured
+        x_est[k] = x
+        v_est[k] = v
+        x_d[k] = xd
+        v_d[k] = vd
+        a_d[k] = ad
+        u_out[k] = u
+        saturated[k] = controller.saturated
+        if estimates:
+            for buffer, value in zip(estimates, ctrl_params().values(), strict=False):
+                buffer[k] = value
+        if delay:
+            applied = pending_u
             pending_u = u
-            actuate(applied, period_s)
+        else:
+            applied = u
+        u_applied[k] = applied
+        actuate(applied, period_s)
     end_x_true = plant.position_m
     wall_time_s = time.perf_counter() - started
 
@@ -291,7 +266,7 @@ def run_rig(rig: SimRig, *, telemetry: bool = False, io: CycleIo | None = None) 
             "x_meas_m": arr(x_meas), "x_est_m": arr(x_est), "v_est_m_per_s": arr(v_est),
             "e_m": error[:n].copy(), "u": command.copy(), "u_applied": arr(u_applied),
             "saturated": sat.astype(np.float64),
-            **{f"p_{name}": arr(buf) for name, buf in estimates.items()},
+            **{f"p_{name}": arr(buf) for name, buf in zip(estimate_names, estimates, strict=True)},
             "t_end_s": np.array([n * period_s]), "x_true_end_m": np.array([end_x_true]),
             "x_d_end_m": np.array([end_x_d]),
         }
