@@ -47,7 +47,6 @@ from drivers import serialurl
 from drivers.base import NO_SAMPLE, Encoder, EncoderSample
 from drivers.errors import DriverConfigError, DriverError
 from drivers.nd_protocol import (
-    LF,
     MM_PER_INCH,
     REPLY_CHARS,
     REQUEST,
@@ -357,7 +356,8 @@ class HeidenhainNdEncoder(Encoder):
 
     def _feed(self, data: bytes) -> None:
         rx = self._rx
-        if not rx and not self._skipping and len(data) == REPLY_CHARS and data[-1] == LF:
+        if not rx and not self._skipping and len(data) == REPLY_CHARS \
+                and data.find(b"\n") == REPLY_CHARS - 1:
             self._on_line(data)
             return
         rx += data

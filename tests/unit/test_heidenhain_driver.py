@@ -101,6 +101,15 @@ class TestLockStep:
             assert enc.stats()["timeouts"] == 0
         assert seqs == [-1, -1, 0, 0, 1, 1, 2, 2, 3]
 
+    def test_period_equal_to_the_link_time_still_gets_a_value_every_cycle(
+            self, rig: tuple[NdReadoutEmulator, str, Ramp], clock: VirtualClock) -> None:
+        emu, url, _ = rig
+        with HeidenhainNdEncoder(url) as enc:
+            period_s = enc.min_period_s()
+            enc.check_period(period_s)
+            seqs = [cycle(enc, emu, clock, period_s=period_s).seq for _ in range(50)]
+        assert seqs == list(range(-1, 49))
+
     def test_unchanged_sample_is_the_same_object(self, rig: tuple[NdReadoutEmulator, str, Ramp],
                                                  clock: VirtualClock) -> None:
         emu, url, _ = rig
