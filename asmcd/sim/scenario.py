@@ -2,15 +2,16 @@
 
 A scenario names the controller (kind, period, preset, gain overrides), the plant
 (model, computation delay, model options, rig-parameter overrides by section) and
-the reference:
-either ``[[moves]]`` (a :class:`~asmcd.trajectory.Program` from
+the reference: either ``[[moves]]`` (a :class:`~asmcd.trajectory.Program` from
 ``start_position_m``) or one ``[reference]`` table (``kind = "sine"``). Every value
 is checked when the file is read; an unknown key or a bad value is a
 :class:`~asmcd.errors.ConfigError` naming the dotted key
 (``moves[2].average_speed_m_per_s: must be > 0``), array indices counting from 0.
-Rig overrides are validated against the rig parameters right away
-(``plant.valve.overlap_fraction``); controller gain keys are passed to
-``make_controller``, which names any it does not know.
+Rig overrides are checked by building the rig parameters
+(``plant.valve.overlap_fraction``), the controller section by building the
+controller once (``controller.k_d``), the reference must stay inside the stroke.
+Plant model options (``[plant] load_force_n = ...``) are checked by ``make_plant``
+when the rig is built.
 
 Built-in scenarios ship as package data in ``asmcd/scenarios/NAME.toml``;
 :func:`load_scenario` takes a built-in name or a path.
@@ -179,7 +180,6 @@ def _plant(table: Table) -> PlantSpec:
     rest = table.rest()
     overrides = {k: v for k, v in rest.items() if isinstance(v, Mapping)}
     options = {k: v for k, v in rest.items() if not isinstance(v, Mapping)}
-    rig_params(overrides, table.path)
     table.finish()
     return PlantSpec(model, delay, overrides, options)
 
@@ -221,6 +221,7 @@ def parse_scenario(data: Mapping[str, Any], *, default_name: str = "scenario",
     seed = top.integer("seed", 0, min=0)
     controller = _controller(top.table("controller", required=True))
     plant = _plant(top.table("plant"))
+    params = rig_params(plant.overrides)
     has_moves, has_reference = "moves" in top, "reference" in top
     if has_moves == has_reference:
         raise ConfigError("moves", "give either [[moves]] or a [reference] table"
@@ -239,8 +240,13 @@ def parse_scenario(data: Mapping[str, Any], *, default_name: str = "scenario",
     scenario = Scenario(name=name, seed=seed, start_position_m=start_m, controller=controller,
                         plant=plant, moves=moves, reference=reference,
                         description=description, source=source)
-    scenario.trajectory()  # reference-level checks (ramp fits, speeds give finite times)
-    check_within_stroke(scenario, rig_params(plant.overrides).cylinder.stroke_m)
+    try:
+        scenario.trajectory()  # reference-level checks: the ramp fits, speeds give finite times
+    except ConfigError as err:
+        if reference is None:
+            raise  # a Program names moves[i] itself
+        raise prefixed("reference", err) from err
+    check_within_stroke(scenario, params.cylinder.stroke_m)
     return scenario
 
 

@@ -151,8 +151,8 @@ def test_bad_scenario_value_names_the_key(path: str, value: Any, key: str) -> No
 
 @pytest.mark.parametrize(("path", "value", "key"), [
     ("reference.kind", "square", "reference.kind"),
-    ("reference.frequency_hz", 0.0, "frequency_hz"),
-    ("reference.ramp_s", 6.0, "ramp_s"),
+    ("reference.frequency_hz", 0.0, "reference.frequency_hz"),
+    ("reference.ramp_s", 6.0, "reference.ramp_s"),
     ("reference.amplitude_m", 0.4, "reference.amplitude_m"),
     ("reference.phase_rad", 1.0, "reference.phase_rad"),
     ("reference.duration_s", _DELETE, "reference.duration_s"),
