@@ -193,9 +193,11 @@ def _resolve(kind: str, name: str, builtins: dict[str, str], group: str,
 
 def encoder_class(name: str) -> type[Encoder]:
     """The Encoder class registered as ``name``."""
-    return _resolve("encoder", name, BUILTIN_ENCODERS, "asmcd.encoders", Encoder)
+    return _resolve("encoder", name, BUILTIN_ENCODERS, "asmcd.encoders",
+                    Encoder)  # type: ignore[type-abstract]
 
 
 def valve_class(name: str) -> type[Valve]:
     """The Valve class registered as ``name``."""
-    return _resolve("valve", name, BUILTIN_VALVES, "asmcd.valves", Valve)
+    return _resolve("valve", name, BUILTIN_VALVES, "asmcd.valves",
+                    Valve)  # type: ignore[type-abstract]
