@@ -159,10 +159,10 @@ def main() -> None:
 
     print("sanity (reference rig)")
     v_full = steady_velocity(1.0, 0.5)
-    v_1pc = steady_velocity(0.01, 10.0)
+    v_1pc = steady_velocity(0.01, 20.0)
     print(f"  steady velocity, spool 100 %: {v_full * 1e3:7.1f} mm/s")
     print(f"  steady velocity, spool   1 %: {v_1pc * 1e3:7.3f} mm/s "
-          f"({v_1pc * 6e4:5.1f} mm/min, after 10 s)")
+          f"({v_1pc * 6e4:5.1f} mm/min, after 20 s)")
     print(f"  spool opening for 100 mm/min: {opening_for(1 / 600, 10.0) * 100:6.3f} %")
     ring, x_mid = ring_frequency_rad_per_s()
     print(f"  oil column at x = {x_mid:.3f} m: step response {ring:6.1f} rad/s, formula "

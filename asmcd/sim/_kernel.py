@@ -313,5 +313,11 @@ def compiled_advance(cache: bool = True) -> AdvanceFn:
         fresh: AdvanceFn = numba.njit(ADVANCE_SIGNATURE, cache=False)(advance)
         return fresh
     if _compiled is None:
-        _compiled = numba.njit(ADVANCE_SIGNATURE, cache=True)(advance)
+        try:
+            _compiled = numba.njit(ADVANCE_SIGNATURE, cache=True)(advance)
+        except RuntimeError as err:
+            if "cannot cache" not in str(err):
+                raise
+            # no writable cache directory (read-only install, no home): compile every run
+            _compiled = numba.njit(ADVANCE_SIGNATURE, cache=False)(advance)
     return _compiled

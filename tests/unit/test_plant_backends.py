@@ -109,3 +109,19 @@ def test_zero_noise_counts_is_pure_quantisation() -> None:
     encoder = EncoderModel(P.encoder, seed=1)
     assert {encoder.read(0.1234567) for _ in range(100)} == {
         math.floor(0.1234567 / 5e-6 + 0.5) * 5e-6}
+
+
+def test_unwritable_numba_cache_compiles_without_caching(monkeypatch: pytest.MonkeyPatch) -> None:
+    numba = pytest.importorskip("numba")
+    calls: list[bool] = []
+
+    def fake_njit(signature: str, cache: bool) -> Any:
+        calls.append(cache)
+        if cache:
+            raise RuntimeError("cannot cache function 'advance': no locator available")
+        return lambda func: func
+
+    monkeypatch.setattr(numba, "njit", fake_njit)
+    monkeypatch.setattr(k, "_compiled", None)
+    assert k.compiled_advance() is k.advance
+    assert calls == [True, False]

@@ -74,7 +74,8 @@ def _steady_extension(params: RigParams, opening: float,
             leak = cyl.leakage_m3_per_s_pa * (pa - pb)
         return pa, pb
 
-    lo, hi = 1e-9, 10.0
+    lo, hi = 1e-9, q_n * math.sqrt(fl.supply_pressure_pa / va.rated_pressure_drop_pa) / (
+        cyl.area_a_m2)
     for _ in range(200):
         v = 0.5 * (lo + hi)
         pa, pb = pressures(v)
@@ -126,7 +127,9 @@ def test_holding_spool_position_cancels_the_piston_leakage() -> None:
     assert abs(centred.position_m - 0.3) > 20e-6  # the creep the holding offset removes
 
 
-@pytest.mark.parametrize(("u", "duration_s"), [(0.2, 1.0), (1.0, 0.5), (-0.3, 0.5)])
+# at 1 % opening the pressure level settles slowly (time constant ~2 s): 20 s
+@pytest.mark.parametrize(("u", "duration_s"), [(0.01, 20.0), (0.2, 1.0), (1.0, 0.5),
+                                              (-0.3, 0.5)])
 def test_steady_velocity_and_pressures_match_the_rated_flow_law(u: float,
                                                                duration_s: float) -> None:
     plant = _plant(position_m=0.05 if u > 0 else 0.55)
