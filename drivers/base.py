@@ -16,6 +16,7 @@ from __future__ import annotations
 import enum
 import importlib
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from types import TracebackType
@@ -109,6 +110,14 @@ class Encoder(_Device):
     sent, starts the next request if one is due, and returns the newest sample.
     """
 
+    @classmethod
+    def from_config(cls, mapping: Mapping[str, Any], *, period_s: float | None = None) -> Self:
+        """Build from the ``[encoder]`` table (without ``driver``); errors name the key.
+
+        ``period_s`` is the loop period the encoder must feed (checked against the link).
+        """
+        raise NotImplementedError(f"{cls.__name__} cannot be built from configuration")
+
     @abstractmethod
     def read(self, now_s: float) -> EncoderSample:
         """Service the link without blocking and return the latest sample."""
@@ -124,6 +133,11 @@ class Encoder(_Device):
 
 class Valve(_Device):
     """A servo valve commanded once per cycle with a normalised spool setpoint in [-1, 1]."""
+
+    @classmethod
+    def from_config(cls, mapping: Mapping[str, Any]) -> Self:
+        """Build from the ``[valve]`` table (without ``driver``); errors name the key."""
+        raise NotImplementedError(f"{cls.__name__} cannot be built from configuration")
 
     @abstractmethod
     def start(self, now_s: float) -> None:

@@ -85,8 +85,8 @@ class HeidenhainNdEncoder(Encoder):
 
     ``request_timeout_s`` defaults to max(30 ms, 4 exchange times), covering a
     USB adapter's 16 ms latency timer; ``stale_limit_s`` to twice the timeout
-    plus one exchange, so one lost reply does not make the value stale at a
-    10 ms period. ``period_s``, when given, is checked with :meth:`check_period`.
+    plus one exchange, or two loop periods plus one exchange if longer, so one
+    lost reply does not make the value stale. ``period_s``, when given, is checked with :meth:`check_period`.
     ``key_prefix`` names the configuration table in error messages.
     """
 
@@ -147,7 +147,9 @@ class HeidenhainNdEncoder(Encoder):
                 f"{self._timeout_s:g} s is shorter than one request and reply take on the line "
                 f"({self._exchange_s * 1e3:.2f} ms at {baud} baud {self._frame})")
         if stale_limit_s is None:
-            stale_limit_s = 2.0 * self._timeout_s + self._exchange_s
+            # one lost reply must not make the value stale, at any loop period
+            stale_limit_s = max(2.0 * self._timeout_s + self._exchange_s,
+                                2.0 * period_s + self._exchange_s if period_s else 0.0)
         self._stale_limit_s = self._positive(stale_limit_s, "stale_limit_s")
         if self._stale_limit_s < self._exchange_s:
             raise DriverConfigError(

@@ -1,0 +1,228 @@
+"""``asmcd demo``: the whole daemon stack against the in-process simulated rig.
+
+What runs is what runs on the rig PC: :class:`~asmcd.daemon.Daemon` with the
+production Heidenhain and CiA 408 drivers, the axis state machine and supervisor,
+the fixed-period loop — only the devices are the emulators of a
+:class:`~asmcd.sim.rig.LockStepRig` (virtual CAN bus, in-process serial line) and
+time is virtual (as fast as the CPU goes) or, with ``realtime=True``, paced by the
+wall clock. The program is the paper's experiment: moves of 100, 300 and 500 mm at
+100 mm/min from 50 mm, each back to the start at a brisker return speed, with
+dwells; the report gives each move's tracking error (true plant position minus the
+reference, like the paper's figures 8-10) and the measured one (what the encoder
+saw).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from array import array
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from asmcd.axis import AxisState, Enable, RunProgram
+from asmcd.clock import VirtualClock
+from asmcd.config import DaemonConfig, config_from_mapping
+from asmcd.control import resolve_preset
+from asmcd.daemon import Daemon, open_drivers
+from asmcd.errors import AsmcdError
+from asmcd.loop import Tick
+from asmcd.sim.params import RigParams, load_rig_params
+from asmcd.sim.plant import make_plant
+from asmcd.sim.rig import LockStepRig
+from asmcd.trajectory import Move
+
+PAPER_SPEED_M_PER_S = 0.1 / 60.0
+RETURN_SPEED_M_PER_S = 0.005
+START_M = 0.05
+DWELL_S = 5.0
+
+
+def paper_program(start_m: float = START_M, dwell_s: float = DWELL_S) -> tuple[Move, ...]:
+    """100, 300, 500 mm at 100 mm/min (cubic, eq. 10), each followed by a return."""
+    moves: list[Move] = []
+    for distance_m in (0.1, 0.3, 0.5):
+        moves.append(Move(to_m=start_m + distance_m, average_speed_m_per_s=PAPER_SPEED_M_PER_S,
+                          dwell_s=dwell_s))
+        moves.append(Move(to_m=start_m, average_speed_m_per_s=RETURN_SPEED_M_PER_S,
+                          dwell_s=dwell_s))
+    return tuple(moves)
+
+
+def demo_config(rig: LockStepRig, *, period_s: float, controller: str,
+                preset: str | None, overrides: Mapping[str, Any] | None = None) -> DaemonConfig:
+    """The embedded default configuration, pointed at the in-process rig."""
+    controller_table: dict[str, Any] = {"kind": controller, **(overrides or {})}
+    if preset is not None:
+        controller_table["preset"] = preset
+    return config_from_mapping({
+        "loop": {"period_s": period_s},
+        "encoder": {"driver": "heidenhain-nd", **rig.encoder_options()},
+        "valve": {"driver": "cia408", **rig.valve_options()},
+        "controller": controller_table,
+        "estimator": {"resolution_m": 5e-6},
+        "axis": {"min_position_m": 0.01, "max_position_m": 0.59, "max_speed_m_per_s": 0.1,
+                 "following_error_m": 0.01, "min_following_error_m": 0.002},
+    }, source="<demo>")
+
+
+@dataclass
+class MoveReport:
+    index: int
+    from_m: float
+    to_m: float
+    speed_m_per_s: float
+    max_abs_error_m: float
+    rms_error_m: float
+    final_abs_error_m: float
+    max_abs_measured_error_m: float
+
+    @property
+    def is_paper_move(self) -> bool:
+        return math.isclose(self.speed_m_per_s, PAPER_SPEED_M_PER_S, rel_tol=1e-6)
+
+
+@dataclass
+class DemoResult:
+    controller: str
+    preset: str
+    period_s: float
+    cycles: int
+    sim_time_s: float
+    wall_time_s: float
+    final_state: str
+    fault: dict[str, Any] | None
+    moves: list[MoveReport] = field(default_factory=list)
+    timing: dict[str, float | int] = field(default_factory=dict)
+    params_final: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "controller": self.controller, "preset": self.preset, "period_s": self.period_s,
+            "io": "drivers", "cycles": self.cycles, "sim_time_s": self.sim_time_s,
+            "wall_time_s": self.wall_time_s,
+            "real_time_factor": self.sim_time_s / self.wall_time_s if self.wall_time_s else None,
+            "final_state": self.final_state, "fault": self.fault,
+            "moves": [{**vars(m), "paper_move": m.is_paper_move} for m in self.moves],
+            "timing": self.timing, "params_final": self.params_final,
+        }
+
+
+class _Recorder:
+    """Per-cycle truth for the report: time, reference, true and measured position."""
+
+    def __init__(self, daemon: Daemon, rig: LockStepRig) -> None:
+        self.daemon = daemon
+        self.rig = rig
+        self.t_s = array("d")
+        self.x_d_m = array("d")
+        self.x_true_m = array("d")
+        self.x_est_m = array("d")
+        self.moving = array("b")
+        self.move_index = array("l")
+
+    def record(self, tick: Tick, cycle: Any) -> None:
+        axis = self.daemon.axis
+        if axis.state is AxisState.MOVING:
+            self.t_s.append(tick.wake_s)
+            self.x_d_m.append(axis.x_d_m)
+            self.x_true_m.append(self.rig.plant.position_m)
+            self.x_est_m.append(axis.position_m)
+            self.move_index.append(axis.move_index)
+
+
+def run_demo(*, period_s: float = 0.1, controller: str = "asmc", preset: str | None = None,
+             realtime: bool = False, params: RigParams | None = None, seed: int = 1,
+             moves: tuple[Move, ...] | None = None,
+             overrides: Mapping[str, Any] | None = None) -> DemoResult:
+    """Run the program through the daemon stack; see the module docstring."""
+    program = moves or paper_program()
+    clock = VirtualClock()
+    plant = make_plant("hydraulic", params or load_rig_params(), seed=seed)
+    plant.reset(START_M)
+    rig = LockStepRig(plant, clock)
+    try:
+        config = demo_config(rig, period_s=period_s, controller=controller, preset=preset,
+                             overrides=overrides)
+        encoder, valve = open_drivers(config)
+        daemon = Daemon(config, clock, encoder, valve)
+        recorder = _Recorder(daemon, rig)
+        daemon.cycle.recorder = recorder
+        if realtime:
+            _pace_with_wall_clock(clock)
+        with rig.serving():
+            daemon.start()
+        enable_at = 5
+        phase = {"ticket": None}
+
+        def script(tick: Tick) -> None:
+            axis = daemon.axis
+            if tick.index == enable_at:
+                axis.request(Enable())
+            elif tick.index == enable_at + 2:
+                phase["ticket"] = axis.request(RunProgram(program))  # type: ignore[assignment]
+            elif tick.index > enable_at + 3 and axis.state is not AxisState.MOVING:
+                daemon.request_stop()
+
+        daemon.cycle.on_cycle = script
+        began = time.perf_counter()
+        daemon.run(start_s=clock.now_s())
+        wall_s = time.perf_counter() - began
+        result = DemoResult(
+            controller=controller, preset=resolve_preset(controller, period_s, preset).name,
+            period_s=period_s, cycles=daemon.loop.cycles,
+            sim_time_s=daemon.loop.cycles * period_s, wall_time_s=wall_s,
+            final_state=daemon.axis.state.value,
+            fault=daemon.axis.fault.as_dict() if daemon.axis.fault else None,
+            moves=_move_reports(recorder, program),
+            timing=daemon.loop.summary().as_dict(),
+            params_final=daemon.controller.params())
+        daemon.shutdown()
+        return result
+    except AsmcdError:
+        raise
+    finally:
+        rig.close()
+
+
+def _pace_with_wall_clock(clock: VirtualClock) -> None:
+    """Make virtual time follow the wall clock: each advance waits out its interval."""
+    inner = clock.on_advance
+    origin = time.monotonic() - clock.now_s()
+
+    def paced(from_s: float, to_s: float) -> None:
+        if inner is not None:
+            inner(from_s, to_s)
+        delay_s = origin + to_s - time.monotonic()
+        if delay_s > 0.0:
+            time.sleep(delay_s)
+
+    clock.on_advance = paced
+
+
+def _move_reports(recorder: _Recorder, program: tuple[Move, ...]) -> list[MoveReport]:
+    index = np.frombuffer(recorder.move_index, dtype=np.int_) if recorder.move_index else \
+        np.zeros(0, dtype=np.int_)
+    x_d = np.frombuffer(recorder.x_d_m) if recorder.x_d_m else np.zeros(0)
+    x_true = np.frombuffer(recorder.x_true_m) if recorder.x_true_m else np.zeros(0)
+    x_est = np.frombuffer(recorder.x_est_m) if recorder.x_est_m else np.zeros(0)
+    reports: list[MoveReport] = []
+    from_m = START_M
+    for i, move in enumerate(program):
+        mask = index == i
+        if not mask.any():
+            break
+        error = x_true[mask] - x_d[mask]
+        measured = x_est[mask] - x_d[mask]
+        speed = move.average_speed_m_per_s or abs(move.to_m - from_m) / (move.duration_s or 1.0)
+        reports.append(MoveReport(
+            index=i, from_m=from_m, to_m=move.to_m, speed_m_per_s=speed,
+            max_abs_error_m=float(np.abs(error).max()),
+            rms_error_m=float(np.sqrt(np.mean(error * error))),
+            final_abs_error_m=float(abs(error[-1])),
+            max_abs_measured_error_m=float(np.abs(measured).max())))
+        from_m = move.to_m
+    return reports
