@@ -86,7 +86,8 @@ class HeidenhainNdEncoder(Encoder):
     ``request_timeout_s`` defaults to max(30 ms, 4 exchange times), covering a
     USB adapter's 16 ms latency timer; ``stale_limit_s`` to twice the timeout
     plus one exchange, or two loop periods plus one exchange if longer, so one
-    lost reply does not make the value stale. ``period_s``, when given, is checked with :meth:`check_period`.
+    lost reply does not make the value stale. ``period_s``, when given, is
+    checked with :meth:`check_period`.
     ``key_prefix`` names the configuration table in error messages.
     """
 
