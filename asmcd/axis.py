@@ -237,6 +237,11 @@ class Axis:
         self._hold_m = float("nan")
         self._speed_ratio = 1.0 / limits.max_speed_m_per_s
         self._enabled_at_s = 0.0
+        self._program: Program | None = None
+        self._move_cycles = -1
+        self._move_sum_sq_m2 = 0.0
+        self._move_max_m = 0.0
+        self._move_last_m = 0.0
         self._estimate_m = float("nan")
         self._estimate_stamp_s = 0.0
         self.events: deque[dict[str, Any]] = deque(maxlen=10_000)
@@ -352,20 +357,32 @@ class Axis:
 
     def _control(self, now_s: float) -> None:
         profile = self._profile
+        ended = False
         if profile is None:
             x_d, v_d, a_d = self._hold_m, 0.0, 0.0
         else:
-            x_d, v_d, a_d = profile.sample(now_s - self._profile_start_s)
+            t_s = now_s - self._profile_start_s
+            x_d, v_d, a_d = profile.sample(t_s)
             if isinstance(profile, Program):
-                self.move_index = profile.segment_index(now_s - self._profile_start_s)
-            if now_s - self._profile_start_s >= profile.duration_s:
-                self._finish_profile(now_s, x_d)
+                index = profile.segment_index(t_s)
+                if index != self.move_index:
+                    self._close_move(now_s, completed=True)
+                    self.move_index = index
+            ended = t_s >= profile.duration_s
         self.x_d_m, self.v_d_m_per_s, self.a_d_m_per_s2 = x_d, v_d, a_d
         error_m = self.position_m - x_d
         self.following_error_m = error_m
         abs_error_m = abs(error_m)
         if abs_error_m > self.peak_following_error_m:
             self.peak_following_error_m = abs_error_m
+        if self._move_cycles >= 0:
+            self._move_cycles += 1
+            self._move_sum_sq_m2 += error_m * error_m
+            if abs_error_m > self._move_max_m:
+                self._move_max_m = abs_error_m
+            self._move_last_m = error_m
+        if ended:
+            self._finish_profile(now_s, x_d)
         lim = self.limits
         allowed_m = lim.following_error_m * abs(v_d) * self._speed_ratio
         if allowed_m < lim.min_following_error_m:
@@ -385,11 +402,39 @@ class Axis:
         self.output_u = u
         self.output_safe = False
 
+    def _open_move(self) -> None:
+        self._move_cycles = 0
+        self._move_sum_sq_m2 = 0.0
+        self._move_max_m = 0.0
+        self._move_last_m = 0.0
+
+    def _close_move(self, now_s: float, *, completed: bool) -> None:
+        """Report the move (segment with its dwell) that just ended: measured errors."""
+        program = self._program
+        if self._move_cycles < 0 or program is None or self.move_index < 0:
+            return
+        n = self._move_cycles
+        self._event(now_s, "move_done", index=self.move_index,
+                    to_m=program.segment_targets_m[self.move_index], completed=completed,
+                    cycles=n, max_abs_error_m=self._move_max_m,
+                    rms_error_m=math.sqrt(self._move_sum_sq_m2 / n) if n else math.nan,
+                    final_error_m=self._move_last_m)
+        self._open_move()
+
+    def _abandon_program(self, now_s: float) -> None:
+        if self._program is not None:
+            self._close_move(now_s, completed=False)
+            self._program = None
+            self._move_cycles = -1
+
     def _finish_profile(self, now_s: float, x_end_m: float) -> None:
         was_program = isinstance(self._profile, Program)
         self._profile = None
         self._hold_m = x_end_m
         if was_program:
+            self._close_move(now_s, completed=True)
+            self._program = None
+            self._move_cycles = -1
             self.moves_completed += 1
             self._event(now_s, "program_done", final_error_m=self.position_m - x_end_m,
                         peak_following_error_m=self.peak_following_error_m)
@@ -435,6 +480,7 @@ class Axis:
                 self._enabled_at_s = now_s
                 self._enter(AxisState.HOLDING, now_s)
         elif isinstance(command, Disable):
+            self._abandon_program(now_s)
             self._profile = None
             self._enter(AxisState.DISABLED, now_s)
         elif isinstance(command, RunProgram):
@@ -443,9 +489,10 @@ class Axis:
             start_m = self._reference_now(now_s)
             if state is AxisState.MOVING:
                 raise CommandRejected("a move is in progress; stop it first")
-            self._profile = Program(start_m, command.moves)
+            self._profile = self._program = Program(start_m, command.moves)
             self._profile_start_s = now_s
             self.move_index = 0
+            self._open_move()
             self.peak_following_error_m = 0.0
             self._event(now_s, "program_start", moves=len(command.moves),
                         targets_m=[m.to_m for m in command.moves],
@@ -454,6 +501,7 @@ class Axis:
         elif isinstance(command, Stop):
             if state is AxisState.MOVING and self._profile is not None:
                 x_d, v_d, _ = self._profile.sample(now_s - self._profile_start_s)
+                self._abandon_program(now_s)
                 if v_d == 0.0:
                     self._profile = None
                     self._hold_m = x_d
@@ -464,6 +512,7 @@ class Axis:
                     self._event(now_s, "stopping", stop_at_m=self._profile.final_position_m)
         elif isinstance(command, QuickStop):
             if state.enabled:
+                self._abandon_program(now_s)
                 self._profile = None
                 self._hold_m = self.position_m
                 self.controller.reset()
@@ -515,6 +564,7 @@ class Axis:
 
     def _trip(self, code: str, reason: str, now_s: float) -> None:
         self.fault = Fault(code, reason, now_s, self.position_m, self.state)
+        self._abandon_program(now_s)
         self._profile = None
         self._event(now_s, "fault", code=code, reason=reason, position_m=self.position_m,
                     peak_following_error_m=self.peak_following_error_m)

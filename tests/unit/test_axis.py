@@ -340,3 +340,34 @@ def test_invalid_limits_name_the_key() -> None:
         AxisLimits(min_position_m=0.5, max_position_m=0.1, max_speed_m_per_s=0.1,
                    following_error_m=0.01, min_following_error_m=0.001, encoder_stale_s=0.1)
     assert info.value.key == "axis.max_position_m"
+
+
+def test_each_move_of_a_program_reports_its_measured_errors() -> None:
+    bench = Bench().enabled()
+    bench.axis.request(RunProgram((Move(to_m=0.101, duration_s=1.0, dwell_s=0.2),
+                                   Move(to_m=0.1, duration_s=1.0))))
+    lag_m = 0.0002
+    for _ in range(250):
+        moving = bench.axis.state is AxisState.MOVING
+        bench.position_m = (bench.axis.x_d_m + bench.axis.v_d_m_per_s * PERIOD_S - lag_m
+                            if moving else 0.1)
+        bench.step()
+    done = [e for e in bench.axis.drain_events() if e["event"] == "move_done"]
+    assert [e["index"] for e in done] == [0, 1]
+    assert all(e["completed"] for e in done)
+    assert done[0]["to_m"] == 0.101 and done[1]["to_m"] == 0.1
+    for event in done:
+        assert event["max_abs_error_m"] == pytest.approx(lag_m, rel=0.05)
+        assert event["rms_error_m"] <= event["max_abs_error_m"]
+
+
+def test_a_fault_mid_move_reports_the_move_as_not_completed() -> None:
+    bench = Bench().enabled()
+    bench.axis.request(RunProgram((Move(to_m=0.2, duration_s=1.0),)))
+    for _ in range(10):
+        bench.position_m = bench.axis.x_d_m if bench.axis.state is AxisState.MOVING else 0.1
+        bench.step()
+    bench.position_m = 0.3
+    bench.step()
+    done = [e for e in bench.axis.drain_events() if e["event"] == "move_done"]
+    assert len(done) == 1 and done[0]["completed"] is False
