@@ -786,10 +786,22 @@ class Cia408Valve(Valve):
         return self._status_word()[0]
 
     def _emcy_note(self) -> str:
-        emcy = self._node.emcy.log[-1] if self._node.emcy.log else None
-        if emcy is None:
-            return ""
-        return f"; last {p.Emcy(emcy.code, emcy.register, bytes(emcy.data))}"
+        """What the valve said about its fault: the last EMCY, else its error objects."""
+        if self._node.emcy.log:
+            emcy = self._node.emcy.log[-1]
+            return f"; last {p.Emcy(emcy.code, emcy.register, bytes(emcy.data))}"
+        o = self.settings.objects
+        notes = []
+        try:
+            if self._od.get_variable(o.error_history.index, o.error_history.subindex):
+                code = self._read(o.error_history, "newest error") & 0xFFFF
+                notes.append(f"last error 0x{code:04X} ({p.describe_emcy_code(code)})")
+            if self._od.get_variable(o.error_register.index, o.error_register.subindex):
+                register = self._read(o.error_register, "error register")
+                notes.append(f"error register 0x{register:02X}")
+        except DriverError as err:
+            notes.append(f"error objects unreadable: {err}")
+        return "; " + ", ".join(notes) if notes else ""
 
     def _send_nmt(self, command: int) -> None:
         msg = can.Message(arbitration_id=self._cob.nmt, is_extended_id=False,

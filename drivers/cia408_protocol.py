@@ -149,6 +149,8 @@ class Cia408Objects:
 
     device_type: ObjectRef = ObjectRef(0x1000)
     error_register: ObjectRef = ObjectRef(0x1001)
+    #: Pre-defined error field: sub 0 the number of errors, sub 1 the newest (code in bits 0-15).
+    error_history: ObjectRef = ObjectRef(0x1003, 1)
     heartbeat_consumer: ObjectRef = ObjectRef(0x1016, 1)
     heartbeat_producer: ObjectRef = ObjectRef(0x1017)
     control_word: ObjectRef = ObjectRef(0x6040)

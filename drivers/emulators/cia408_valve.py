@@ -33,6 +33,7 @@ time in one does not count in the other.
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import signal
 import struct
@@ -62,6 +63,7 @@ _EPS_S = 1e-9
 _MAX_FRAMES_PER_SERVICE = 4096
 
 ABORT_DEVICE_STATE = 0x08000022
+ABORT_NO_DATA = 0x08000024
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_CANNOT_MAP = 0x06040041
 ABORT_PDO_LENGTH = 0x06040042
@@ -110,12 +112,18 @@ class EmulatorStats:
     emcy_log: list[p.Emcy] = field(default_factory=list)
 
 
+@functools.lru_cache(maxsize=16)
+def _object_dictionary(eds: str, node_id: int) -> canopen.ObjectDictionary:
+    """The parsed EDS, shared by emulators of one node id (they only read it)."""
+    return canopen.import_od(eds, node_id)
+
+
 class _ValveNode(LocalNode):
     """canopen's LocalNode without its heartbeat thread (heartbeats come from service())."""
 
     def __init__(self, node_id: int, eds: str | Path,
                  on_read: Callable[..., int | None], on_write: Callable[..., None]) -> None:
-        super().__init__(node_id, str(eds))
+        super().__init__(node_id, _object_dictionary(str(eds), node_id))
         self._write_callbacks.remove(self.nmt.on_write)
         self._read_callbacks.append(on_read)
         self._write_callbacks.append(on_write)
@@ -183,6 +191,7 @@ class Cia408ValveEmulator:
 
         self._conditions: set[str] = set()
         self._device_fault_code = p.EMCY_DEVICE_HARDWARE
+        self._error_history: list[int] = []
         # Device, NMT and timer state; every value is (re)set by _power_on().
         self._nmt = NMT_INITIALISING
         self._state = ValveState.NOT_READY
@@ -360,6 +369,8 @@ class Cia408ValveEmulator:
 
     def _run(self, clock: Callable[[], float], tick_s: float) -> None:
         try:
+            with self._lock:
+                self._service(clock())
             while not self._stop_thread.is_set():
                 msg = self._bus.recv(tick_s)
                 with self._lock:
@@ -405,6 +416,8 @@ class Cia408ValveEmulator:
 
     def _service(self, now_s: float) -> None:
         self._begin(now_s)
+        if self._boot_pending and now_s + _EPS_S >= self._boot_at_s:
+            self._boot(now_s)
         recv = self._bus.recv
         for _ in range(_MAX_FRAMES_PER_SERVICE):
             msg = recv(0.0)
@@ -623,6 +636,12 @@ class Cia408ValveEmulator:
 
     def _on_sdo_read(self, index: int, subindex: int, od: ODVariable) -> int | None:
         self._check_refusal(index, subindex)
+        if index == self.objects.error_history.index:
+            if subindex == 0:
+                return len(self._error_history)
+            if subindex > len(self._error_history):
+                raise SdoAbortedError(ABORT_NO_DATA)
+            return self._error_history[subindex - 1]
         return self._dynamic_value(p.ObjectRef(index, subindex))
 
     def _dynamic_value(self, ref: p.ObjectRef) -> int | None:
@@ -701,6 +720,10 @@ class Cia408ValveEmulator:
         elif ref == o.heartbeat_consumer:
             self._set_consumer(value)
             return False
+        elif ref.index == o.error_history.index and ref.subindex == 0:
+            if value != 0:
+                raise SdoAbortedError(ABORT_VALUE_RANGE)
+            self._error_history.clear()
         elif ref.index == 0x1014 and ref.subindex == 0:
             self._emcy_cob = None if value & p.PDO_COB_ID_INVALID else value & 0x7FF
             return False
@@ -801,6 +824,8 @@ class Cia408ValveEmulator:
         if condition is not None:
             self._conditions.add(condition)
         self._error_register |= p.error_register_for(code)
+        self._error_history.insert(0, code)
+        del self._error_history[8:]
         self._send_emcy(p.Emcy(code, self._error_register))
         if not self._state.is_fault:
             self._state = ValveState.FAULT_REACTION
