@@ -342,6 +342,7 @@ class Cia408Valve(Valve):
         self._network.add_node(self._node)
         self._node.sdo.RESPONSE_TIMEOUT = s.sdo_timeout_s
         self._present = threading.Event()
+        self._start_nmt_state: int | None = None
         self._node.nmt.add_heartbeat_callback(self._on_start_heartbeat)
         self._notifier: can.Notifier | None = None
 
@@ -370,7 +371,6 @@ class Cia408Valve(Valve):
         }
 
         self._started = False
-        self._stopped = False
         self._state = ValveState.UNKNOWN
         self._spool_actual = math.nan
         self._stamp_s = -math.inf
@@ -410,6 +410,7 @@ class Cia408Valve(Valve):
         s = self.settings
         self._started = False
         self._present.clear()
+        self._start_nmt_state = None
         self._node.emcy.log.clear()
         try:
             self._notifier = can.Notifier(self._bus, self._network.listeners,
@@ -443,7 +444,6 @@ class Cia408Valve(Valve):
         self._last_status_s = None
         self._next_master_s = None
         self._started = True
-        self._stopped = False
 
     def command(self, u: float, now_s: float) -> None:
         """One setpoint PDO (control word ACTIVE, INT16 setpoint), plus SYNC if configured.
@@ -487,7 +487,7 @@ class Cia408Valve(Valve):
             self._counters["rx_errors"] += 1
             self._latch(f"CAN receive failed: {err}")
         self._last_poll_s = now_s
-        if self._started and not self._stopped:
+        if self._started:
             self._supervise(now_s)
         if self._status_dirty:
             self._status = ValveStatus(self._state, self._spool_actual, self._stamp_s,
@@ -503,7 +503,6 @@ class Cia408Valve(Valve):
                                data=p.nmt_payload(_STOP_NMT[self.settings.stop_nmt],
                                                   self.settings.node_id)))
         self._started = False
-        self._stopped = True
 
     def stats(self) -> dict[str, Any]:
         """Counters and the last events, for status and telemetry (not for the hot path)."""
@@ -640,6 +639,7 @@ class Cia408Valve(Valve):
     # --- start() helpers -------------------------------------------------------------------
 
     def _on_start_heartbeat(self, nmt_state: int) -> None:
+        self._start_nmt_state = nmt_state
         self._present.set()
 
     def _wait_present(self) -> None:
@@ -660,6 +660,8 @@ class Cia408Valve(Valve):
                 raise DeviceTimeoutError(
                     f"valve node {s.node_id}: no boot-up, heartbeat or SDO answer within "
                     f"{s.boot_timeout_s} s on {self._bus.channel_info}")
+        if self._start_nmt_state == p.NMT_STATE_STOPPED:
+            self._send_nmt(p.NMT_PRE_OPERATIONAL)
 
     def _check_device_type(self) -> None:
         s = self.settings

@@ -7,8 +7,11 @@ server; everything with timing it does itself, so that it can run in lock-step:
 - NMT slave with boot-up message and heartbeat producer (0x1017);
 - the CiA 408 device state machine driven by the control word 0x6040 (SDO or RPDO), fault
   reset on a rising edge of bit 3, status word 0x6041;
-- RPDOs and TPDOs from the communication / mapping objects 0x1400-0x1BFF (TPDOs on SYNC
-  for transmission types 1-240, on their event timer or on change for 254/255);
+- RPDOs and TPDOs from the communication / mapping objects 0x1400-0x1BFF: an RPDO takes
+  effect on reception whatever its transmission type (a synchronous RPDO is not held
+  back to the next SYNC); TPDOs go on SYNC for transmission types 1-240 (type 0: on SYNC
+  when changed), on their event timer or on change for 254/255; a PDO must have exactly
+  its mapped length, else it is dropped with EMCY 0x8210 / 0x8220;
 - EMCY (COB-ID 0x1014) on entering a fault, error register 0x1001, error reset EMCY;
 - its own fail-safe, independent of the host: the deadline of each RPDO (event timer
   0x1400+n sub 5, CiA 301 "RPDO timeout", EMCY 0x8250) and the master heartbeat

@@ -336,6 +336,17 @@ def test_stop_holds_disables_and_stops_the_node(rig: Rig) -> None:
         rig.valve.command(0.1, rig.now_s)
 
 
+def test_start_after_stop_wakes_the_stopped_valve(rig: Rig) -> None:
+    rig.run(3, 0.5)
+    rig.valve.stop(rig.now_s)
+    rig.emulator.service(rig.now_s)
+    assert rig.emulator.nmt_state == p.NMT_STATE_STOPPED
+    with rig.emulator.threaded():
+        rig.valve.start(rig.now_s)
+    assert state_of(rig.emulator) is ValveState.ACTIVE
+    assert rig.run(3, 0.5).fault is None
+
+
 def test_event_driven_status_pdo_without_sync(buses: Buses) -> None:
     made = make_rig(buses, sync=False, tpdo_event_period_s=0.02)
     made.peer.drain()
