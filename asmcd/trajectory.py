@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from asmcd.errors import ConfigError
+from asmcd.tables import Table
 
 PROFILES = ("cubic", "quintic")
 """Names accepted by :attr:`Move.profile`."""
@@ -131,6 +132,23 @@ class Move:
             return float(self.duration_s)
         assert self.average_speed_m_per_s is not None
         return abs(self.to_m - from_m) / self.average_speed_m_per_s
+
+
+def read_move(table: Table) -> Move:
+    """One ``[[moves]]`` table (scenarios, ``asmcd program`` files); errors name the key."""
+    to_m = table.number("to_m")
+    duration_s = table.number("duration_s") if "duration_s" in table else None
+    speed = (table.number("average_speed_m_per_s")
+             if "average_speed_m_per_s" in table else None)
+    profile = table.text("profile", "cubic")
+    dwell_s = table.number("dwell_s", 0.0)
+    table.finish()
+    try:
+        return Move(to_m=to_m, duration_s=duration_s, average_speed_m_per_s=speed,
+                    profile=profile, dwell_s=dwell_s)
+    except ConfigError as err:
+        key = f"{table.path}.{err.key}" if err.key else table.path
+        raise ConfigError(key, err.reason) from err
 
 
 @dataclass(frozen=True, slots=True)

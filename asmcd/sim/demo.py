@@ -19,6 +19,7 @@ import time
 from array import array
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,11 +29,12 @@ from asmcd.clock import VirtualClock
 from asmcd.config import DaemonConfig, config_from_mapping
 from asmcd.control import resolve_preset
 from asmcd.daemon import Daemon, open_drivers
-from asmcd.errors import AsmcdError
 from asmcd.loop import Tick
+from asmcd.service import Service
 from asmcd.sim.params import RigParams, load_rig_params
 from asmcd.sim.plant import make_plant
 from asmcd.sim.rig import LockStepRig
+from asmcd.telemetry import make_run_id
 from asmcd.trajectory import Move
 
 PAPER_SPEED_M_PER_S = 0.1 / 60.0
@@ -53,7 +55,8 @@ def paper_program(start_m: float = START_M, dwell_s: float = DWELL_S) -> tuple[M
 
 
 def demo_config(rig: LockStepRig, *, period_s: float, controller: str,
-                preset: str | None, overrides: Mapping[str, Any] | None = None) -> DaemonConfig:
+                preset: str | None, overrides: Mapping[str, Any] | None = None,
+                telemetry: Mapping[str, Any] | None = None) -> DaemonConfig:
     """The embedded default configuration, pointed at the in-process rig."""
     controller_table: dict[str, Any] = {"kind": controller, **(overrides or {})}
     if preset is not None:
@@ -66,6 +69,7 @@ def demo_config(rig: LockStepRig, *, period_s: float, controller: str,
         "estimator": {"resolution_m": 5e-6},
         "axis": {"min_position_m": 0.01, "max_position_m": 0.59, "max_speed_m_per_s": 0.1,
                  "following_error_m": 0.01, "min_following_error_m": 0.002},
+        "telemetry": dict(telemetry or {}),
     }, source="<demo>")
 
 
@@ -98,6 +102,8 @@ class DemoResult:
     moves: list[MoveReport] = field(default_factory=list)
     timing: dict[str, float | int] = field(default_factory=dict)
     params_final: dict[str, float] = field(default_factory=dict)
+    run_id: str = ""
+    output: Path | None = None
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -108,28 +114,26 @@ class DemoResult:
             "final_state": self.final_state, "fault": self.fault,
             "moves": [{**vars(m), "paper_move": m.is_paper_move} for m in self.moves],
             "timing": self.timing, "params_final": self.params_final,
+            "run": self.run_id, "output": str(self.output) if self.output else None,
         }
 
 
-class _Recorder:
-    """Per-cycle truth for the report: time, reference, true and measured position."""
+class _Truth:
+    """Per-cycle truth for the report, while moving: reference, true and measured position."""
 
     def __init__(self, daemon: Daemon, rig: LockStepRig) -> None:
-        self.daemon = daemon
-        self.rig = rig
-        self.t_s = array("d")
+        self.axis = daemon.axis
+        self.plant = rig.plant
         self.x_d_m = array("d")
         self.x_true_m = array("d")
         self.x_est_m = array("d")
-        self.moving = array("b")
         self.move_index = array("l")
 
-    def record(self, tick: Tick, cycle: Any) -> None:
-        axis = self.daemon.axis
+    def record(self) -> None:
+        axis = self.axis
         if axis.state is AxisState.MOVING:
-            self.t_s.append(tick.wake_s)
             self.x_d_m.append(axis.x_d_m)
-            self.x_true_m.append(self.rig.plant.position_m)
+            self.x_true_m.append(self.plant.position_m)
             self.x_est_m.append(axis.position_m)
             self.move_index.append(axis.move_index)
 
@@ -137,53 +141,59 @@ class _Recorder:
 def run_demo(*, period_s: float = 0.1, controller: str = "asmc", preset: str | None = None,
              realtime: bool = False, params: RigParams | None = None, seed: int = 1,
              moves: tuple[Move, ...] | None = None,
-             overrides: Mapping[str, Any] | None = None) -> DemoResult:
-    """Run the program through the daemon stack; see the module docstring."""
+             overrides: Mapping[str, Any] | None = None,
+             output: Path | None = None, run_id: str | None = None) -> DemoResult:
+    """Run the program through the daemon stack; see the module docstring.
+
+    With ``output`` the service shell writes its JSON log (``asmcd.log``) and its
+    telemetry (``telemetry/``) there, as on the rig.
+    """
     program = moves or paper_program()
+    run = run_id or make_run_id()
     clock = VirtualClock()
     plant = make_plant("hydraulic", params or load_rig_params(), seed=seed)
     plant.reset(START_M)
     rig = LockStepRig(plant, clock)
     try:
+        telemetry = {"directory": str(output / "telemetry")} if output is not None else None
         config = demo_config(rig, period_s=period_s, controller=controller, preset=preset,
-                             overrides=overrides)
+                             overrides=overrides, telemetry=telemetry)
         encoder, valve = open_drivers(config)
-        daemon = Daemon(config, clock, encoder, valve)
-        recorder = _Recorder(daemon, rig)
-        daemon.cycle.recorder = recorder
+        service = Service(config, clock, encoder, valve, run_id=run)
+        daemon = service.daemon
+        truth = _Truth(daemon, rig)
         if realtime:
             _pace_with_wall_clock(clock)
-        with rig.serving():
-            daemon.start()
         enable_at = 5
-        phase = {"ticket": None}
 
         def script(tick: Tick) -> None:
             axis = daemon.axis
+            truth.record()
             if tick.index == enable_at:
                 axis.request(Enable())
             elif tick.index == enable_at + 2:
-                phase["ticket"] = axis.request(RunProgram(program))  # type: ignore[assignment]
+                axis.request(RunProgram(program))
             elif tick.index > enable_at + 3 and axis.state is not AxisState.MOVING:
                 daemon.request_stop()
 
         daemon.cycle.on_cycle = script
-        began = time.perf_counter()
-        daemon.run(start_s=clock.now_s())
-        wall_s = time.perf_counter() - began
-        result = DemoResult(
+        try:
+            with rig.serving():
+                service.start()
+            began = time.perf_counter()
+            daemon.run(start_s=clock.now_s())
+            wall_s = time.perf_counter() - began
+        finally:
+            service.shutdown()
+        return DemoResult(
             controller=controller, preset=resolve_preset(controller, period_s, preset).name,
             period_s=period_s, cycles=daemon.loop.cycles,
             sim_time_s=daemon.loop.cycles * period_s, wall_time_s=wall_s,
             final_state=daemon.axis.state.value,
             fault=daemon.axis.fault.as_dict() if daemon.axis.fault else None,
-            moves=_move_reports(recorder, program),
+            moves=_move_reports(truth, program),
             timing=daemon.loop.summary().as_dict(),
-            params_final=daemon.controller.params())
-        daemon.shutdown()
-        return result
-    except AsmcdError:
-        raise
+            params_final=daemon.controller.params(), run_id=run, output=output)
     finally:
         rig.close()
 
@@ -203,7 +213,7 @@ def _pace_with_wall_clock(clock: VirtualClock) -> None:
     clock.on_advance = paced
 
 
-def _move_reports(recorder: _Recorder, program: tuple[Move, ...]) -> list[MoveReport]:
+def _move_reports(recorder: _Truth, program: tuple[Move, ...]) -> list[MoveReport]:
     index = np.frombuffer(recorder.move_index, dtype=np.int_) if recorder.move_index else \
         np.zeros(0, dtype=np.int_)
     x_d = np.frombuffer(recorder.x_d_m) if recorder.x_d_m else np.zeros(0)

@@ -33,7 +33,7 @@ from asmcd.errors import ConfigError
 from asmcd.sim.params import RigParams, load_rig_params, prefixed
 from asmcd.sim.plant import PLANT_MODELS
 from asmcd.tables import Table, load_toml
-from asmcd.trajectory import Move, Program, Reference, SineReference
+from asmcd.trajectory import Move, Program, Reference, SineReference, read_move
 
 REFERENCE_KINDS = ("sine",)
 
@@ -184,21 +184,6 @@ def _plant(table: Table) -> PlantSpec:
     return PlantSpec(model, delay, overrides, options)
 
 
-def _move(table: Table) -> Move:
-    to_m = table.number("to_m")
-    duration_s = table.number("duration_s") if "duration_s" in table else None
-    speed = (table.number("average_speed_m_per_s")
-             if "average_speed_m_per_s" in table else None)
-    profile = table.text("profile", "cubic")
-    dwell_s = table.number("dwell_s", 0.0)
-    table.finish()
-    try:
-        return Move(to_m=to_m, duration_s=duration_s, average_speed_m_per_s=speed,
-                    profile=profile, dwell_s=dwell_s)
-    except ConfigError as err:
-        raise prefixed(table.path, err) from err
-
-
 def _reference(table: Table) -> SineSpec:
     table.text("kind", choices=REFERENCE_KINDS)
     spec = SineSpec(
@@ -229,7 +214,7 @@ def parse_scenario(data: Mapping[str, Any], *, default_name: str = "scenario",
     moves: tuple[Move, ...] = ()
     reference: SineSpec | None = None
     if has_moves:
-        moves = tuple(_move(t) for t in top.tables("moves"))
+        moves = tuple(read_move(t) for t in top.tables("moves"))
         if not moves:
             raise ConfigError("moves", "at least one move is needed")
         start_m = top.number("start_position_m")

@@ -1,10 +1,4 @@
-"""The ``asmcd`` command line: one argparse parser, one subcommand per verb.
-
-Subcommands register themselves in :func:`build_parser` through an ``add_*_parser``
-function that sets ``handler`` (``args -> exit code``); :func:`main` runs the chosen
-handler and turns the project's own errors into one line on stderr: exit code 2 for
-a configuration error (unknown scenario, bad file, bad value), 1 for any other
-:class:`~asmcd.errors.AsmcdError`. Programming errors keep their traceback.
+"""``asmcd sim``: scenarios in simulation, and the ASMC/PID comparison.
 
 ``asmcd sim`` runs one scenario lock-step in virtual time (:mod:`asmcd.sim.runner`)
 and prints a short table (errors in um) or, with ``--json``, one JSON object;
@@ -16,24 +10,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
-from collections.abc import Callable, Sequence
 from typing import Any, TextIO
 
-from asmcd.errors import AsmcdError, ConfigError
-
-Handler = Callable[[argparse.Namespace], int]
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"must be > 0: {text!r}")
-    return value
+from asmcd.cli.common import positive_float
+from asmcd.errors import ConfigError
 
 
 def add_sim_parser(subparsers: Any) -> None:
@@ -47,7 +28,7 @@ def add_sim_parser(subparsers: Any) -> None:
     sim.add_argument("--controller", choices=("asmc", "pid"),
                      help="run another controller kind than the scenario's")
     sim.add_argument("--preset", metavar="NAME", help="controller preset (gain set)")
-    sim.add_argument("--period", type=_positive_float, metavar="S",
+    sim.add_argument("--period", type=positive_float, metavar="S",
                      help="controller period in seconds")
     sim.add_argument("--plant", metavar="PATH",
                      help="TOML with rig-reference keys (any subset, same sections) "
@@ -62,30 +43,6 @@ def add_sim_parser(subparsers: Any) -> None:
                           "nominal and on a changed plant")
     sim.add_argument("--list", action="store_true", help="list the built-in scenarios")
     sim.set_defaults(handler=_sim)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The ``asmcd`` parser with every subcommand registered."""
-    parser = argparse.ArgumentParser(
-        prog="asmcd",
-        description="Adaptive sliding-mode position control of a hydraulic cylinder.")
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    add_sim_parser(subparsers)
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``asmcd`` console script; returns the exit code."""
-    args = build_parser().parse_args(argv)
-    handler: Handler = args.handler
-    try:
-        return handler(args)
-    except ConfigError as err:
-        print(f"asmcd {args.command}: error: {err}", file=sys.stderr)
-        return 2
-    except AsmcdError as err:
-        print(f"asmcd {args.command}: {type(err).__name__}: {err}", file=sys.stderr)
-        return 1
 
 
 # ---------------------------------------------------------------------------
