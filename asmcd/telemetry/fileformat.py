@@ -27,9 +27,10 @@ within the run), ``opened_utc``/``opened_unix_ns``/``opened_monotonic_ns`` (to m
 the loop clock's ``t_s`` to wall time on a CLOCK_MONOTONIC run) and ``extra`` (the
 daemon's configuration summary).
 
-A block is written with one write call and the writer cuts the file back to the
-last whole block after a failed write, so after a crash a file reads up to its
-last flushed block; a file without an end block was not closed cleanly.
+A block goes out in one write call (continued after a short write), and the writer
+cuts the file back to the last whole block after a failed write, so after a crash a
+file reads up to its last flushed block; a file without an end block was not closed
+cleanly.
 
 Reading it with numpy alone (trusting the file; :func:`read_telemetry` checks CRCs)::
 

@@ -99,9 +99,9 @@ def _generic_getters(keys: Sequence[str], params: Sequence[str]) -> tuple[Getter
 class CycleRecorder:
     """Fill one ring row per control cycle from the cycle's objects (see module docstring)."""
 
-    __slots__ = ("_buffer", "_components", "_controller", "_driver_errors",
-                 "_estimates", "_nan_components", "_pack", "_ring", "_row_bytes", "_slots",
-                 "direct", "schema")
+    __slots__ = ("_axis_code", "_axis_state", "_buffer", "_components", "_controller",
+                 "_driver_errors", "_estimates", "_nan_components", "_pack", "_ring",
+                 "_row_bytes", "_slots", "_valve_code", "_valve_state", "direct", "schema")
 
     def __init__(self, ring: TelemetryRing, controller: Controller) -> None:
         expected = TelemetrySchema.for_controller(controller)
@@ -126,6 +126,12 @@ class CycleRecorder:
         self._row_bytes = ring.schema.row_bytes
         self._pack = struct.Struct(f"<{ring.schema.width}d").pack_into
         self._driver_errors = 0
+        # the last state seen and its code: an Enum dict lookup costs ~0.2 us, states
+        # change rarely, an identity test is nearly free
+        self._axis_state: object = None
+        self._axis_code = 0
+        self._valve_state: object = None
+        self._valve_code = 0
 
     def record(self, tick: Tick, cycle: ControlCycle) -> None:
         """Pack this cycle's row into the ring and publish it (loop thread)."""
@@ -153,7 +159,12 @@ class CycleRecorder:
             valve_code = 0
             spool = math.nan
         else:
-            valve_code = VALVE_STATE_CODES[status.state]
+            valve_state = status.state
+            if valve_state is self._valve_state:
+                valve_code = self._valve_code
+            else:
+                self._valve_state = valve_state
+                self._valve_code = valve_code = VALVE_STATE_CODES[valve_state]
             spool = status.spool_actual
             if status.fault is not None or valve_code in _VALVE_FAULT_CODES:
                 flags |= _VALVE_FAULT
@@ -169,11 +180,17 @@ class CycleRecorder:
         if errors != self._driver_errors:
             self._driver_errors = errors
             flags |= _DRIVER_ERROR
+        state = axis.state
+        if state is self._axis_state:
+            state_code = self._axis_code
+        else:
+            self._axis_state = state
+            self._axis_code = state_code = STATE_CODES[state]
         ring = self._ring
         head = ring.head
         self._pack(
             self._buffer, (head % self._slots) * self._row_bytes,
-            now_s, tick.index, tick.lateness_s, tick.last_exec_s, STATE_CODES[axis.state], flags,
+            now_s, tick.index, tick.lateness_s, tick.last_exec_s, state_code, flags,
             valve_code, axis.move_index, axis.x_d_m, axis.v_d_m_per_s, axis.a_d_m_per_s2,
             axis.position_m, axis.velocity_m_per_s, x_meas_m, age_s, axis.following_error_m,
             axis.output_u, spool, *components, *self._estimates(controller))

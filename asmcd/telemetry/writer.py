@@ -55,7 +55,8 @@ from asmcd.telemetry.fileformat import (
 from asmcd.telemetry.ring import FloatArray, RowBatch, TelemetryRing
 
 Report = Callable[[str, dict[str, Any]], None]
-"""``on_report(event, fields)``: called from the writer thread; must not block long."""
+"""``on_report(event, fields)``: called by whichever thread runs the writer's step (the
+writer thread, or a caller of flush/close); must not block long."""
 
 _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}\Z")
 
@@ -159,7 +160,7 @@ class TelemetryWriter:
         self.fsync_interval_s = fsync_interval_s
         self.on_report = on_report
         self._opener = opener
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # on_report may call stats()/flush() back
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._reopen_requested = False

@@ -110,7 +110,7 @@ def last_row(recorder: CycleRecorder) -> dict[str, float]:
 
 
 def test_the_asmc_schema_has_its_sliding_variable_and_one_column_per_estimate() -> None:
-    names = TelemetrySchema.for_controller(make_controller("asmc", PERIOD_S)).names
+    names = TelemetrySchema.for_controller(make_controller("asmc", PERIOD_S, "paper")).names
     assert names[:len(BASE_COLUMNS)] == tuple(c.name for c in BASE_COLUMNS)
     assert names[len(BASE_COLUMNS):] == ("s_m_per_s", "eta", "yp", "kd_s", "u_unsat", "p_m_hat",
                                          "p_d_hat", "p_fc_pos_hat", "p_fc_neg_hat")
@@ -118,7 +118,7 @@ def test_the_asmc_schema_has_its_sliding_variable_and_one_column_per_estimate() 
 
 def test_the_estimates_of_switched_on_extensions_get_columns_too() -> None:
     names = TelemetrySchema.for_controller(
-        make_controller("asmc", PERIOD_S, overrides=ASMC_EXTENDED)).names
+        make_controller("asmc", PERIOD_S, "paper", overrides=ASMC_EXTENDED)).names
     assert names[-2:] == ("p_d_asym_hat", "p_offset_hat")
 
 
@@ -133,11 +133,12 @@ def test_a_ring_built_for_another_controller_is_refused() -> None:
         CycleRecorder(ring, make_controller("asmc", PERIOD_S))
 
 
-@pytest.mark.parametrize(("kind", "overrides"), [("asmc", {}), ("asmc", ASMC_EXTENDED),
-                                                 ("pid", {})])
+@pytest.mark.parametrize(("kind", "preset", "overrides"), [
+    ("asmc", "paper", {}), ("asmc", "paper", ASMC_EXTENDED), ("asmc", None, {}),
+    ("pid", None, {})])
 def test_direct_slot_reads_equal_the_controllers_components_and_params(
-        kind: str, overrides: Mapping[str, Any]) -> None:
-    controller = make_controller(kind, PERIOD_S, overrides=overrides)
+        kind: str, preset: str | None, overrides: Mapping[str, Any]) -> None:
+    controller = make_controller(kind, PERIOD_S, preset, overrides=overrides)
     cycle, recorder = build(controller)
     assert recorder.direct
     rnd = random.Random(5)
