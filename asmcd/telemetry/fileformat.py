@@ -149,9 +149,11 @@ def encode_block_header(kind: int, first_row: int, dropped_before: int, rows: in
 class TelemetryData:
     """Rows read from one or more telemetry files.
 
-    ``rows`` is ``(n, width)`` float64; ``row_index`` the producer's row number of
-    each row (a jump is a gap of ``dropped`` rows); ``notes`` says where reading
-    stopped and why, and what was missing (empty for a clean, closed file).
+    ``rows`` is ``(n, width)`` float64 in column-major (Fortran) order, so every
+    column (:meth:`column`, :meth:`to_columns`) is a contiguous 1-D view; ``row_index``
+    is the producer's row number of each row (a jump is a gap of dropped rows);
+    ``notes`` says where reading stopped and why, and what was missing (empty for a
+    clean, closed file).
     """
 
     header: dict[str, Any]
@@ -385,7 +387,8 @@ def read_telemetry_files(paths: Iterable[str | os.PathLike[str]], *, verify_crc:
             previous = scan
         total = sum(rows for scan in scans for _, _, rows in scan.payloads)
         width = scans[0].schema.width
-        out: FloatArray = np.empty((total, width), dtype=DTYPE)
+        # column-major: each column contiguous, as summaries, plots and pandas use them
+        out: FloatArray = np.empty((total, width), dtype=DTYPE, order="F")
         index_out: IntArray = np.empty(total, dtype=np.int64)
         at = 0
         for scan in scans:

@@ -83,6 +83,7 @@ def test_to_columns_gives_one_1d_array_per_column_and_the_row_numbers(tmp_path: 
     assert list(columns) == ["row", "t_s", "x_m", "flags"]
     np.testing.assert_array_equal(columns["flags"], written[:, 2])
     assert columns["row"].dtype == np.int64 and columns["t_s"].ndim == 1
+    assert all(column.flags.c_contiguous for column in columns.values())
 
 
 def test_the_header_and_blocks_are_8_byte_aligned(tmp_path: Path) -> None:
