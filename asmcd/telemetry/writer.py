@@ -29,6 +29,7 @@ Tests and the daemon's shutdown call :meth:`TelemetryWriter.flush` /
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import re
@@ -36,7 +37,8 @@ import threading
 import time
 import traceback
 import zlib
-from collections.abc import Callable, Mapping
+from collections import deque
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -55,8 +57,9 @@ from asmcd.telemetry.fileformat import (
 from asmcd.telemetry.ring import FloatArray, RowBatch, TelemetryRing
 
 Report = Callable[[str, dict[str, Any]], None]
-"""``on_report(event, fields)``: called by whichever thread runs the writer's step (the
-writer thread, or a caller of flush/close); must not block long."""
+"""``on_report(event, fields)``: called by whichever thread ran the writer's step (the
+writer thread, or a caller of flush/close), after the writer released its lock; must
+not block long."""
 
 _RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}\Z")
 
@@ -160,7 +163,8 @@ class TelemetryWriter:
         self.fsync_interval_s = fsync_interval_s
         self.on_report = on_report
         self._opener = opener
-        self._lock = threading.RLock()  # on_report may call stats()/flush() back
+        self._lock = threading.Lock()
+        self._reports: deque[tuple[str, dict[str, Any]]] = deque()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._reopen_requested = False
@@ -199,7 +203,7 @@ class TelemetryWriter:
         """Open the first file now (a failure is reported, not raised) and start the thread."""
         if self._thread is not None or self._closed:
             return
-        with self._lock:
+        with self._locked():
             if self._file is None:
                 try:
                     self._open_locked()
@@ -216,6 +220,20 @@ class TelemetryWriter:
                 self.writer_bugs += 1
                 self._report("telemetry_writer_error", error=repr(err),
                              traceback=traceback.format_exc())
+                self._deliver_reports()
+
+    @contextlib.contextmanager
+    def _locked(self) -> Iterator[None]:
+        """Hold the writer's lock; deliver the reports queued meanwhile after releasing it.
+
+        So ``on_report`` runs with no lock held and may call back into the writer.
+        """
+        self._lock.acquire()
+        try:
+            yield
+        finally:
+            self._lock.release()
+            self._deliver_reports()
 
     def request_reopen(self) -> None:
         """Close the current file and open a new one at the next flush (signal-safe)."""
@@ -228,7 +246,7 @@ class TelemetryWriter:
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout_s)
-        with self._lock:
+        with self._locked():
             if self._closed:
                 return
             self._drain_locked()
@@ -252,7 +270,7 @@ class TelemetryWriter:
 
     def step(self) -> int:
         """One flush: reopen if asked, drain the ring into the current file; rows written."""
-        with self._lock:
+        with self._locked():
             if self._closed:
                 return 0
             if self._reopen_requested:
@@ -262,7 +280,7 @@ class TelemetryWriter:
 
     def flush(self, sync: bool = True) -> int:
         """Write everything committed so far and (``sync``) fsync it; rows written."""
-        with self._lock:
+        with self._locked():
             if self._closed:
                 return 0
             written = self._drain_locked()
@@ -276,7 +294,7 @@ class TelemetryWriter:
 
     def reopen(self) -> None:
         """Write what is pending, close the current file and open a new one now."""
-        with self._lock:
+        with self._locked():
             if not self._closed:
                 self._reopen_locked()
 
@@ -527,14 +545,23 @@ class TelemetryWriter:
             self._last_reported_error = ""
 
     def _report(self, event: str, **fields: Any) -> None:
+        if self.on_report is not None:
+            self._reports.append((event, fields))
+
+    def _deliver_reports(self) -> None:
         callback = self.on_report
-        if callback is None:
-            return
-        try:
-            callback(event, fields)
-        except Exception as err:  # the daemon's logger must not stop the writer: count it
-            self.callback_errors += 1
-            self.last_callback_error = repr(err)
+        while self._reports:
+            try:
+                event, fields = self._reports.popleft()
+            except IndexError:  # another thread delivered the last one
+                return
+            if callback is None:
+                continue
+            try:
+                callback(event, fields)
+            except Exception as err:  # the daemon's logger must not stop the writer: count it
+                self.callback_errors += 1
+                self.last_callback_error = repr(err)
 
 
 def _describe(err: OSError) -> str:

@@ -419,3 +419,22 @@ def test_an_existing_file_name_is_skipped_not_overwritten(tmp_path: Path) -> Non
     writer.close()
     assert taken.read_bytes() == b"someone else's"
     assert len(read_telemetry(tmp_path / "telemetry-test-00001.tlm")) == 2
+
+
+def test_the_report_callback_may_call_back_into_the_writer(tmp_path: Path) -> None:
+    ring = TelemetryRing(SCHEMA, 100)
+    seen: list[int] = []
+
+    def on_report(event: str, fields: dict[str, Any]) -> None:
+        if event == "telemetry_file_opened":
+            seen.append(writer.stats()["files_opened"])
+            writer.flush(sync=False)  # the lock is free: no deadlock, no re-entry
+
+    writer = make_writer(ring, tmp_path, on_report=on_report)
+    produce(ring, 4)
+    writer.step()
+    produce(ring, 3)
+    writer.reopen()
+    writer.close()
+    assert seen == [1, 2]
+    assert len(read_telemetry_files(telemetry_files(tmp_path))) == 7
