@@ -79,6 +79,11 @@ class Service:
         self.command_timeout_s = max(2.0, 50.0 * config.loop.period_s)
         self._watchdog_s = watchdog_interval_s()
         self.watchdog_pings = 0
+        self._next_ping_s = -math.inf
+        self._cycles_at_ping = -1
+        self._next_stats_s = -math.inf
+        self._last_status = ""
+        self._last_overruns = 0
 
     # --- commands (socket thread) ---------------------------------------------------------
 
@@ -130,37 +135,40 @@ class Service:
             else:
                 log.info(kind, **event)
 
-    def _housekeeping(self) -> None:
+    def housekeeping_step(self, now_s: float) -> None:
+        """One pass of the housekeeping thread at monotonic time ``now_s``.
+
+        Logs queued axis events; pings the watchdog if it is due *and* the loop has
+        completed a cycle since the last ping; sends STATUS when it changed; logs the
+        timing statistics (and new overruns) every ``loop.status_interval_s``.
+        """
         loop = self.daemon.loop
-        tick_s = min(0.1, self._watchdog_s or 0.1)
-        next_stats = time.monotonic() + self.config.loop.status_interval_s
-        next_ping = time.monotonic()
-        cycles_at_ping = -1
-        last_status = ""
-        last_overruns = 0
-        while not self._stop.wait(tick_s):
-            self._log_events()
-            now = time.monotonic()
-            if self._watchdog_s is not None and now >= next_ping:
-                # ping only if the loop has made progress since the last ping
-                if loop.cycles != cycles_at_ping:
-                    self.notifier.watchdog()
-                    self.watchdog_pings += 1
-                    cycles_at_ping = loop.cycles
-                next_ping = now + self._watchdog_s
-            status = self._status_line()
-            if status != last_status:
-                self.notifier.status(status)
-                last_status = status
-            if now >= next_stats:
-                summary = loop.summary().as_dict()
-                if loop.overruns != last_overruns:
-                    log.warning("overruns", new=loop.overruns - last_overruns,
-                                total=loop.overruns, skipped_ticks=loop.skipped_ticks)
-                    last_overruns = loop.overruns
-                log.info("timing", **{k: v for k, v in summary.items()
+        self._log_events()
+        if self._watchdog_s is not None and now_s >= self._next_ping_s:
+            if loop.cycles != self._cycles_at_ping:
+                self.notifier.watchdog()
+                self.watchdog_pings += 1
+                self._cycles_at_ping = loop.cycles
+            self._next_ping_s = now_s + self._watchdog_s
+        status = self._status_line()
+        if status != self._last_status:
+            self.notifier.status(status)
+            self._last_status = status
+        if now_s >= self._next_stats_s:
+            if loop.overruns != self._last_overruns:
+                log.warning("overruns", new=loop.overruns - self._last_overruns,
+                            total=loop.overruns, skipped_ticks=loop.skipped_ticks)
+                self._last_overruns = loop.overruns
+            if loop.cycles:
+                log.info("timing", **{k: v for k, v in loop.summary().as_dict().items()
                                       if not (isinstance(v, float) and math.isnan(v))})
-                next_stats = now + self.config.loop.status_interval_s
+            self._next_stats_s = now_s + self.config.loop.status_interval_s
+
+    def _housekeeping(self) -> None:
+        tick_s = min(0.1, self._watchdog_s or 0.1)
+        self._next_stats_s = time.monotonic() + self.config.loop.status_interval_s
+        while not self._stop.wait(tick_s):
+            self.housekeeping_step(time.monotonic())
         self._log_events()
 
     # --- lifecycle (main thread) ---------------------------------------------------------
@@ -178,15 +186,20 @@ class Service:
         signal.signal(signal.SIGINT, stop)
         signal.signal(signal.SIGHUP, reopen)
 
-    def start(self) -> None:
-        """Bring the valve up and start the threads around the loop; READY to systemd."""
+    def start(self, *, housekeeping_thread: bool = True) -> None:
+        """Bring the valve up and start the threads around the loop; READY to systemd.
+
+        Without the housekeeping thread (lock-step tests) the caller drives
+        :meth:`housekeeping_step` itself.
+        """
         log.info("starting", **self.config.summary())
         self.daemon.start()
         if self.telemetry is not None:
             self.telemetry.start()
         if self.server is not None:
             self.server.start()
-        self._housekeeper.start()
+        if housekeeping_thread:
+            self._housekeeper.start()
         self.notifier.ready(self._status_line())
         log.info("ready", socket=str(self.config.socket.path) if self.server else None)
 
