@@ -136,6 +136,7 @@ def test_commands_over_the_socket_drive_the_axis(tmp_path: Path) -> None:
     sock_path = tmp_path / "asmcd.sock"
     stack = Stack(tmp_path, socket_path=sock_path)
     stop = threading.Event()
+    loop: threading.Thread | None = None
     try:
         stack.start(housekeeping_thread=False)
 
@@ -167,5 +168,7 @@ def test_commands_over_the_socket_drive_the_axis(tmp_path: Path) -> None:
     finally:
         stop.set()
         stack.daemon.loop.stop()
+        if loop is not None:
+            loop.join(timeout=30.0)
         stack.close()
     assert stack.daemon.axis.state is AxisState.DISABLED
