@@ -70,3 +70,23 @@ class VirtualClock:
         if self.on_advance is not None:
             self.on_advance(self._now_s, deadline_s)
         self._now_s = deadline_s
+
+
+def pace_with_wall_clock(clock: VirtualClock) -> None:
+    """Make ``clock`` follow the monotonic clock: each advance also waits out its interval.
+
+    The lock-step rig still advances exactly one period per tick (repeatable data
+    path), but the loop now runs in real time: ``asmcd demo --realtime``, and tests
+    that talk to the daemon from another thread while it moves.
+    """
+    inner = clock.on_advance
+    origin_s = time.monotonic() - clock.now_s()
+
+    def paced(from_s: float, to_s: float) -> None:
+        if inner is not None:
+            inner(from_s, to_s)
+        delay_s = origin_s + to_s - time.monotonic()
+        if delay_s > 0.0:
+            time.sleep(delay_s)
+
+    clock.on_advance = paced

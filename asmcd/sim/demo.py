@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from asmcd.axis import AxisState, Enable, RunProgram
-from asmcd.clock import VirtualClock
+from asmcd.clock import VirtualClock, pace_with_wall_clock
 from asmcd.config import DaemonConfig, config_from_mapping
 from asmcd.control import resolve_preset
 from asmcd.daemon import Daemon, open_drivers
@@ -163,7 +163,7 @@ def run_demo(*, period_s: float = 0.1, controller: str = "asmc", preset: str | N
         daemon = service.daemon
         truth = _Truth(daemon, rig)
         if realtime:
-            _pace_with_wall_clock(clock)
+            pace_with_wall_clock(clock)
         enable_at = 5
 
         def script(tick: Tick) -> None:
@@ -196,21 +196,6 @@ def run_demo(*, period_s: float = 0.1, controller: str = "asmc", preset: str | N
             params_final=daemon.controller.params(), run_id=run, output=output)
     finally:
         rig.close()
-
-
-def _pace_with_wall_clock(clock: VirtualClock) -> None:
-    """Make virtual time follow the wall clock: each advance waits out its interval."""
-    inner = clock.on_advance
-    origin = time.monotonic() - clock.now_s()
-
-    def paced(from_s: float, to_s: float) -> None:
-        if inner is not None:
-            inner(from_s, to_s)
-        delay_s = origin + to_s - time.monotonic()
-        if delay_s > 0.0:
-            time.sleep(delay_s)
-
-    clock.on_advance = paced
 
 
 def _move_reports(recorder: _Truth, program: tuple[Move, ...]) -> list[MoveReport]:

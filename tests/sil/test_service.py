@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 
 from asmcd.axis import AxisState
-from asmcd.clock import VirtualClock
+from asmcd.clock import VirtualClock, pace_with_wall_clock
 from asmcd.commands import CommandError, send_command
 from asmcd.config import config_from_mapping
 from asmcd.daemon import open_drivers
@@ -135,6 +135,8 @@ def test_a_stalled_loop_stops_the_watchdog_pings(tmp_path: Path,
 def test_commands_over_the_socket_drive_the_axis(tmp_path: Path) -> None:
     sock_path = tmp_path / "asmcd.sock"
     stack = Stack(tmp_path, socket_path=sock_path)
+    # real-time pacing: the move below really lasts 5 s while the client talks to it
+    pace_with_wall_clock(stack.clock)
     stop = threading.Event()
     loop: threading.Thread | None = None
     try:
@@ -156,7 +158,7 @@ def test_commands_over_the_socket_drive_the_axis(tmp_path: Path) -> None:
         with pytest.raises(CommandError, match="soft limits"):
             send_command(sock_path, {"cmd": "move", "to_m": 0.9, "duration_s": 1.0})
         assert send_command(sock_path, {"cmd": "move", "to_m": 0.06,
-                                        "duration_s": 1.0})["state"] == "moving"
+                                        "duration_s": 5.0})["state"] == "moving"
         status = send_command(sock_path, {"cmd": "status"})
         assert status["run"] == "test-run"
         assert status["valve"]["state"] == "active"
