@@ -18,11 +18,14 @@ costs more per cycle and has a fixed delay; a "time since the last count change"
 estimator is exact on slow ramps but needs ad-hoc logic at standstill and at
 reversals.
 
-Default bandwidth (:func:`default_bandwidth_rad_s`): ``min(200 rad/s, 1.5 / T)``:
-at 1 kHz 200 rad/s (below the ~300 rad/s oil-column mode, so the velocity estimate
-does not excite it, and still 30 Hz of velocity bandwidth); at 10 Hz 15 rad/s
-(``theta = 0.22``: close to the raw difference, whose quantisation is only 3 % of
-the 1.67 mm/s move speed there).
+Default bandwidth (:func:`default_bandwidth_rad_s`): ``min(100 rad/s, 0.5 / T)``.
+At 1 kHz 100 rad/s, a third of the ~300 rad/s oil-column mode: measured on the
+hydraulic plant (benchmarks/tune_control.py), 200 rad/s let the velocity feedback
+excite that mode on the heavier changed plant (sine-20mm with mass x3: 399 um max
+error with tuned-1ms at 200 rad/s, 190 um at 100 rad/s, nominal figures within 10 %).
+At 10 Hz 5 rad/s (``theta = 0.61``): the paper's gains in the mm-percent reading have
+``K_D Kv ~ 9``, and a velocity loop sampled at 100 ms is unstable for ``K_D Kv > 1``
+on a near-raw difference (15 rad/s diverged; 5 rad/s tracks paper-100mm within 74 um).
 
 Samples:
 
@@ -35,11 +38,10 @@ Samples:
   :attr:`VelocityEstimator.invalid_count` counts them (the supervisor faults the
   axis on a stale or invalid encoder, not the estimator).
 
-Measured on a quantised ramp at 100 mm/min, 5 um counts, defaults, after the
-transient (``tests/unit/test_estimate.py``, figures from
-``PYTHONPATH=. python -m asmcd.estimate``): at 1 kHz velocity error RMS 31 um/s
-(1.9 %), position error max 0.5 um; at 10 Hz velocity error RMS 19 um/s,
-position error max 1.7 um. See :func:`ramp_figures`.
+Measured on a quantised ramp at 100 mm/min, 5 um counts, default bandwidth, second
+half of a 20 s run (:func:`ramp_figures`, asserted in tests/unit/test_estimate.py):
+at 1 kHz velocity error RMS 7.8 um/s (0.5 % of the speed), position error max 0.28 um;
+at 10 Hz velocity error RMS 1.8 um/s, position error max 0.99 um.
 """
 
 from __future__ import annotations
@@ -48,9 +50,9 @@ import math
 
 from asmcd.errors import ConfigError
 
-MAX_BANDWIDTH_RAD_S = 200.0
-"""Upper bound of the default bandwidth (below the oil-column mode of the rig)."""
-BANDWIDTH_PERIODS = 1.5
+MAX_BANDWIDTH_RAD_S = 100.0
+"""Upper bound of the default bandwidth (a third of the oil-column mode of the rig)."""
+BANDWIDTH_PERIODS = 0.5
 """Default bandwidth at slow rates: this many radians per loop period."""
 
 

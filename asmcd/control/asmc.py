@@ -25,6 +25,10 @@ output limit) with the estimates of the previous cycle, then steps
 each estimate, exact for a diagonal Gamma) unless the output was clipped in this cycle
 (``freeze_on_saturation``) or ``|s_k|`` is inside the adaptation dead zone.
 
+Extensions (switchable, off by default; see :class:`AsmcConfig`): ``velocity_asymmetry``
+appends ``sigma x_r'`` to Y (``sigma = 2 eta - 1``), ``rest_offset`` appends
+``1 - |sigma|``; both adapt by the same law.
+
 Hot path: :meth:`AsmcController.update` is plain float arithmetic on slot
 attributes: no allocation beyond the float results, no logging.
 """
@@ -113,8 +117,9 @@ class AsmcController:
         yp = self._m * y_a + self._d * y_v + self._fp * eta - self._fn * (1.0 - eta)
         if self._asym:
             yp += self._da * sigma * y_v
+        rest = 1.0 - (sigma if sigma >= 0.0 else -sigma)
         if self._offset:
-            yp += self._u0
+            yp += self._u0 * rest
         kd_s = self._k_d * s
         u_unsat = yp - kd_s
         if u_unsat - u_unsat != 0.0:
@@ -166,7 +171,7 @@ class AsmcController:
             self._da = -bound if da < -bound else (bound if da > bound else da)
         if self._offset:
             bound = c.offset_hat_limit
-            u0 = self._u0 - self._g_u0 * s_a
+            u0 = self._u0 - self._g_u0 * rest * s_a
             self._u0 = -bound if u0 < -bound else (bound if u0 > bound else u0)
         return u
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -174,8 +174,10 @@ class AsmcConfig:
       ``sigma x_r'`` (``sigma = 2 eta - 1``), so the velocity gain seen moving
       positive is ``d^ + d^a`` and moving negative ``d^ - d^a``. A single-rod cylinder
       on a symmetric valve is faster extending than retracting (0.248 vs 0.204 m/s).
-    * ``rest_offset`` -- extension: an extra estimate ``u^0`` with regressor 1,
-      a constant command offset (valve null bias) that adapts also at rest.
+    * ``rest_offset`` -- extension: an extra estimate ``u^0`` with regressor
+      ``1 - |sigma|``: the command that holds the rod at rest (leakage creep, null
+      bias inside an overlapped null), active and adapting only while the reference
+      is at rest or inside the boundary layer, so it does not disturb F^c+/- in motion.
     * ``output_limit`` -- ``|u|`` is clipped to it (1.0 = full spool stroke).
 
     Initial estimates (``*_hat_init``) come from the preset: the paper does not state
@@ -335,16 +337,44 @@ def _check_symmetric(config: Any, init: str, limit: str) -> None:
                                       f"got {value!r}")
 
 
+DIAGONAL_KEYS: dict[str, tuple[str, ...]] = {
+    "gamma": ("gamma_m", "gamma_d", "gamma_fc_pos", "gamma_fc_neg"),
+}
+"""Override keys that take a list: ``gamma = [g1, g2, g3, g4]`` is Gamma = diag(g1..g4)."""
+
+
+def _expand_diagonals(config: Any, overrides: Mapping[str, Any]) -> dict[str, Any]:
+    expanded: dict[str, Any] = {}
+    names = {field.name for field in dataclasses.fields(config)}
+    for name, value in overrides.items():
+        targets = DIAGONAL_KEYS.get(name)
+        if targets is None or not set(targets) <= names:
+            expanded[name] = value
+            continue
+        if isinstance(value, str) or not isinstance(value, Sequence) or \
+                len(value) != len(targets):
+            raise ConfigError(_key(name), f"must be a list of {len(targets)} numbers "
+                                          f"({', '.join(targets)}), got {value!r}")
+        for index, (target, item) in enumerate(zip(targets, value, strict=True)):
+            if target in overrides:
+                raise ConfigError(_key(target), f"given twice: also as {name}[{index}]")
+            if isinstance(item, bool) or not isinstance(item, int | float):
+                raise ConfigError(f"{_key(name)}[{index}]", f"must be a number, got {item!r}")
+            expanded[target] = float(item)
+    return expanded
+
+
 def apply_overrides(config: Any, overrides: Mapping[str, Any] | None) -> Any:
     """``config`` with ``overrides`` applied and validated; unknown keys are errors.
 
-    Integers are accepted for float fields; booleans only for bool fields.
+    Integers are accepted for float fields; booleans only for bool fields; the keys
+    of :data:`DIAGONAL_KEYS` take a list.
     """
     if not overrides:
         return config.validate()
     names = {field.name: field for field in dataclasses.fields(config)}
     changes: dict[str, Any] = {}
-    for name, value in overrides.items():
+    for name, value in _expand_diagonals(config, overrides).items():
         if name not in names:
             if name in ("kind", "preset", "period_s"):
                 raise ConfigError(_key(name), "is an argument of make_controller, not a gain "
@@ -459,8 +489,9 @@ def pid_gains(period_s: float, rig: RigNumbers = NOMINAL_RIG,
     """PID + FF gains for a valve-controlled cylinder, from the rig's numbers and a rule.
 
     The plant is nearly a velocity source ``x' = Kv u`` behind the spool lag, so:
-    ``ff1 = (1/Kv+ + 1/Kv-) / 2`` (velocity feed-forward), ``ff2 = ff1 * 2 zeta /
-    omega_v`` (the spool lag), ``omega_c = min(omega_h / hydraulic_ratio,
+    ``ff1 = (1/Kv+ + 1/Kv-) / 2`` (velocity feed-forward), ``ff2 = ff1 (2 zeta /
+    omega_v + T/2)`` (the spool lag and the half-period delay of the zero-order hold),
+    ``omega_c = min(omega_h / hydraulic_ratio,
     sampling_ratio / period_s)``, ``p_gain = omega_c * ff1`` (closed loop pole at
     ``omega_c`` for the velocity plant), ``i_gain = p_gain * omega_c /
     integral_ratio``, ``d_gain = derivative_ratio * p_gain / omega_h``.
@@ -474,7 +505,7 @@ def pid_gains(period_s: float, rig: RigNumbers = NOMINAL_RIG,
         "i_gain": p_gain * omega_c / rule.integral_ratio,
         "d_gain": rule.derivative_ratio * p_gain / rig.hydraulic_natural_frequency_rad_s,
         "ff1": ff1,
-        "ff2": ff1 * rig.valve_lag_s,
+        "ff2": ff1 * (rig.valve_lag_s + 0.5 * period_s),
         "output_limit": rule.output_limit,
     }
 
@@ -493,28 +524,101 @@ class Preset:
     description: str
 
 
-def _asmc_presets() -> dict[str, Preset]:
-    rig = NOMINAL_RIG
+@dataclass(frozen=True, slots=True)
+class AsmcTuning:
+    """The named numbers behind a tuned ASMC preset (see :func:`asmc_tuned_values`).
+
+    Rates are given as equivalent integral gains: with ``s ~ lambda e`` an estimate
+    moving at ``-gamma Y s`` integrates the position error at ``gamma lambda Y``, so
+    ``gamma = rate / lambda`` keeps the integral action when ``lambda`` changes.
+    """
+
+    bandwidth_rad_s: float
+    """Position-loop bandwidth ``K_D lambda / d^``; the position gain is ``K_D lambda``."""
+    k_d: float
+    """Velocity gain K_D (u per m/s). Small: the measured velocity carries the lightly
+    damped oil-column mode, and ``K_D Kv`` near 1 destabilises the loop."""
+    friction_rate: float
+    """``gamma_fc lambda`` (u per m s): integral action of F^c+/- while moving."""
+    velocity_rate: float
+    """``gamma_d lambda`` (= ``gamma_d_asym lambda``), u s per m^2 s."""
+    offset_rate: float = 0.0
+    """``gamma_offset lambda``; > 0 switches the rest-offset extension on."""
+    dead_zone_m: float = 0.0
+    """Adaptation dead zone as a position error: ``|s| <= dead_zone_m lambda``."""
+    eta_boundary_m_per_s: float = 2.0e-4
+    fc_hat_min: float = 0.0
+    """Lower bound of F^c+/-: on a valve F^c absorbs the null bias, of either sign."""
+
+
+def asmc_tuned_values(period_s: float, tuning: AsmcTuning,
+                      rig: RigNumbers = NOMINAL_RIG) -> dict[str, Any]:
+    """ASMC configuration values for a rig and a period from the named numbers of a tuning.
+
+    Structure (each part measured to matter on the hydraulic plant, see
+    benchmarks/tune_control.py): desired-compensation regressor; eta from the sign of
+    x_d' with a boundary layer; the velocity-asymmetry extension (Kv+ != Kv-);
+    initial estimates from the rig: ``d^ = (1/Kv+ + 1/Kv-)/2``,
+    ``d^a = (1/Kv+ - 1/Kv-)/2``, ``m^ = d^ (2 zeta/omega_v + T/2)`` (spool lag and the
+    half-period delay of the zero-order hold), F^c = 0; ``m^`` not adapted (adapting it
+    changed no figure by more than 2 %).
+    """
     d_nominal = rig.mean_inverse_velocity_gain_s_per_m
+    lam = tuning.bandwidth_rad_s * d_nominal / tuning.k_d
+    values: dict[str, Any] = {
+        "k_d": tuning.k_d,
+        "lambda_per_s": lam,
+        "gamma_m": 0.0,
+        "gamma_d": tuning.velocity_rate / lam,
+        "gamma_fc_pos": tuning.friction_rate / lam,
+        "gamma_fc_neg": tuning.friction_rate / lam,
+        "m_hat_init": d_nominal * (rig.valve_lag_s + 0.5 * period_s),
+        "d_hat_init": d_nominal,
+        "adapt_dead_zone_m_per_s": tuning.dead_zone_m * lam,
+        "fc_hat_min": tuning.fc_hat_min,
+        "eta_source": "desired",
+        "eta_boundary_m_per_s": tuning.eta_boundary_m_per_s,
+        "desired_compensation": True,
+        "velocity_asymmetry": True,
+        "gamma_d_asym": tuning.velocity_rate / lam,
+        "d_asym_hat_init": 0.5 * (1.0 / rig.velocity_gain_extend_m_per_s
+                                  - 1.0 / rig.velocity_gain_retract_m_per_s),
+    }
+    if tuning.offset_rate > 0.0:
+        values.update(rest_offset=True, gamma_offset=tuning.offset_rate / lam)
+    return values
+
+
+TUNING_1MS = AsmcTuning(
+    bandwidth_rad_s=NOMINAL_RIG.hydraulic_natural_frequency_rad_s / 8.0, k_d=0.05,
+    friction_rate=3000.0, velocity_rate=3.0e5, dead_zone_m=4.0e-6, fc_hat_min=-0.01)
+"""1 kHz: loop bandwidth omega_h / 8 (the PID rule's omega_h / 10 left the ASMC at the
+PID's level on the changed plant's slow moves, where the leakage creep at start
+dominates; omega_h / 7 made the changed plant's sine oscillate); the dead zone (4 um,
+under one count) stops the hunting that the integral action of F^c would start
+against breakaway friction at rest; F^c may go to -0.01 because on a valve it
+absorbs a null bias of either sign."""
+
+TUNING_100MS = AsmcTuning(
+    bandwidth_rad_s=7.8, k_d=1.0, friction_rate=20.0, velocity_rate=1.0e4,
+    offset_rate=20.0, dead_zone_m=2.0e-6)
+"""10 Hz: bandwidth 0.78 / T (discrete pole of the velocity plant near 0.2..0.4 over
+Kv = 0.2..0.29 m/s); the rest offset learns the spool offset that stops leakage
+creep, which the slow loop otherwise only finds through a position error."""
+
+
+def _asmc_presets() -> dict[str, Preset]:
+    d_nominal = NOMINAL_RIG.mean_inverse_velocity_gain_s_per_m
     paper = Preset(
         "paper", 0.1,
         {**paper_gains("mm-percent"), "d_hat_init": d_nominal},
         "the paper's K_D, lambda and Gamma (Table I) in the mm-percent reading; initial "
         "d^ = nominal 1/Kv of the reference rig, the other estimates 0; no robustness "
         "options but the default projection and saturation freeze")
-    tuned_100ms = Preset(
-        "tuned-100ms", 0.1,
-        {"k_d": 60.0, "lambda_per_s": 3.0, "gamma_m": 0.0, "gamma_d": 1.0e4,
-         "gamma_fc_pos": 2.0, "gamma_fc_neg": 2.0, "d_hat_init": d_nominal,
-         "eta_boundary_m_per_s": 2.0e-4, "desired_compensation": True},
-        "reference rig at 10 Hz (tuned on the hydraulic plant)")
-    tuned_1ms = Preset(
-        "tuned-1ms", 0.001,
-        {"k_d": 300.0, "lambda_per_s": 40.0, "gamma_m": 0.0, "gamma_d": 1.0e5,
-         "gamma_fc_pos": 20.0, "gamma_fc_neg": 20.0, "d_hat_init": d_nominal,
-         "m_hat_init": d_nominal * rig.valve_lag_s,
-         "eta_boundary_m_per_s": 2.0e-4, "desired_compensation": True},
-        "reference rig at 1 kHz (tuned on the hydraulic plant)")
+    tuned_100ms = Preset("tuned-100ms", 0.1, asmc_tuned_values(0.1, TUNING_100MS),
+                         "asmc_tuned_values(0.1 s, TUNING_100MS) for the reference rig")
+    tuned_1ms = Preset("tuned-1ms", 0.001, asmc_tuned_values(0.001, TUNING_1MS),
+                       "asmc_tuned_values(1 ms, TUNING_1MS) for the reference rig")
     return {p.name: p for p in (paper, tuned_100ms, tuned_1ms)}
 
 

@@ -155,6 +155,17 @@ def test_rest_offset_extension_integrates_s_at_rest() -> None:
     assert ctl.update(0.0, 0.0, 0.0, 0.0, 0.0) == pytest.approx(-0.02)
 
 
+def test_rest_offset_is_silent_and_frozen_while_the_reference_moves() -> None:
+    ctl = make(1.0, rest_offset=True, gamma_offset=2.0, offset_hat_init=-0.02, k_d=0.0,
+               lambda_per_s=1.0, eta_source="desired", eta_boundary_m_per_s=0.01)
+    assert ctl.update(0.0, 0.02, 0.0, 0.01, 0.02) == pytest.approx(0.0)
+    assert ctl.params()["offset_hat"] == -0.02
+    # half-way into the boundary layer: half the offset, half the adaptation
+    ctl.update(0.0, 0.005, 0.0, 0.01, 0.005)
+    assert ctl.components()["yp"] == pytest.approx(-0.01)
+    assert ctl.params()["offset_hat"] == pytest.approx(-0.02 - 2.0 * 0.5 * 0.01)
+
+
 @given(index=st.integers(0, 4), bad=st.sampled_from([math.nan, math.inf, -math.inf]))
 def test_non_finite_input_raises_control_error(index: int, bad: float) -> None:
     ctl = make(m_hat_init=0.1, d_hat_init=1.0)

@@ -62,14 +62,14 @@ def test_noise_counts_are_rejected_far_better_than_by_differencing() -> None:
 def test_stale_sample_returns_the_last_estimate_unchanged() -> None:
     est = VelocityEstimator(0.001, COUNT_M)
     est.reset(0.0)
-    for k in range(50):
+    for k in range(300):
         last = est.update(0.01 * k * 0.001, k * 0.001)
-    again = est.update(123.0, 49 * 0.001)        # same stamp: not a new reading
+    again = est.update(123.0, 299 * 0.001)       # same stamp: not a new reading
     older = est.update(123.0, 10 * 0.001)
     nan_stamp = est.update(123.0, math.nan)
     assert again == last == older == nan_stamp
     assert est.stale_count == 3
-    _, v = est.update(0.01 * 0.050, 0.050)
+    _, v = est.update(0.01 * 0.300, 0.300)
     assert v == pytest.approx(0.01, rel=1e-3)
 
 
@@ -111,9 +111,10 @@ def test_first_sample_after_reset_sets_the_position() -> None:
 
 
 def test_default_bandwidth_follows_the_period() -> None:
-    assert default_bandwidth_rad_s(0.001) == 200.0
-    assert default_bandwidth_rad_s(0.1) == pytest.approx(15.0)
-    assert VelocityEstimator(0.1, COUNT_M).bandwidth_rad_s == pytest.approx(15.0)
+    assert default_bandwidth_rad_s(0.001) == 100.0
+    assert default_bandwidth_rad_s(0.01) == pytest.approx(50.0)
+    assert default_bandwidth_rad_s(0.1) == pytest.approx(5.0)
+    assert VelocityEstimator(0.1, COUNT_M).bandwidth_rad_s == pytest.approx(5.0)
     assert VelocityEstimator(0.001, COUNT_M, bandwidth_rad_s=50.0).bandwidth_rad_s == 50.0
 
 
