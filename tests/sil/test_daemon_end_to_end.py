@@ -85,11 +85,33 @@ def test_move_of_20_mm_in_2_s_returns_to_holding_at_the_target(stack: SilStack) 
     assert stack.axis_state() is AxisState.HOLDING
 
 
-def test_bumpless_enable_from_rest(make_stack: Make) -> None:
+def test_asmc_move_returns_to_holding_near_the_target(make_stack: Make) -> None:
+    """The paper's controller through the whole stack, with bounds that do not hang on tuning.
+
+    ``asmcd sim --scenario paper-300mm-1khz --json`` (direct I/O, 1 kHz) gives 4 um max
+    error; here the period is 10 ms (the ND link at 38400 baud cannot feed 1 kHz), where
+    the ASMC presets are not the paper's operating point. Measured: 165 um max tracking
+    error, 26 um one second after the move; the bounds are a third of the following-error
+    limit and ten encoder counts.
+    """
+    target_m = START_M + MOVE_M
+    stack = make_stack(controller={"kind": "asmc"})
+    stack.enable()
+    assert stack.request(RunProgram((Move(to_m=target_m, duration_s=MOVE_S),))).error is None
+    stack.run_until(lambda s: s.axis.state is not AxisState.MOVING, 300, "move end")
+    assert stack.axis_state() is AxisState.HOLDING, stack.axis.fault
+    assert max(abs(e) for e in moving(stack)) < stack.config.axis.min_following_error_m / 3
+    stack.run_cycles(round(1.0 / PERIOD_S))
+    assert stack.axis_state() is AxisState.HOLDING
+    assert abs(stack.plant.position_m - target_m) < 10 * COUNT_M
+
+
+@pytest.mark.parametrize("kind", ["pid", "asmc"])
+def test_bumpless_enable_from_rest(make_stack: Make, kind: str) -> None:
     # no piston leakage: the rod stands still with the spool centred, so any motion
     # after enable is the enable's own doing
     plant = make_plant("hydraulic", rig_params(cylinder__leakage_m3_per_s_pa=0.0), seed=1)
-    stack = make_stack(plant=plant)
+    stack = make_stack(plant=plant, controller={"kind": kind})
     stack.run_cycles(20)
     before_m = stack.plant.position_m
     first = stack.cycles

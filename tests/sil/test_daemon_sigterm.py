@@ -19,15 +19,17 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from asmcd.axis import Enable
-from asmcd.clock import VirtualClock
+from asmcd.clock import pace_with_wall_clock
 from asmcd.daemon import run_until_stopped
 from drivers import cia408_protocol as p
 from tests.sil.conftest import NMT_COB_ID, SilStack, setpoint_frames
@@ -35,21 +37,6 @@ from tests.sil.conftest import NMT_COB_ID, SilStack, setpoint_frames
 READY_TIMEOUT_S = 120.0
 EXIT_TIMEOUT_S = 20.0
 RUNNING_AFTER_CYCLES = 30
-
-
-def pace_with_wall_clock(clock: VirtualClock) -> None:
-    """Each advance of the virtual clock waits until the wall clock has caught up."""
-    inner = clock.on_advance
-    origin_s = time.monotonic() - clock.now_s()
-
-    def paced(from_s: float, to_s: float) -> None:
-        if inner is not None:
-            inner(from_s, to_s)
-        delay_s = origin_s + to_s - time.monotonic()
-        if delay_s > 0.0:
-            time.sleep(delay_s)
-
-    clock.on_advance = paced
 
 
 def main(state_file: str) -> int:
@@ -84,39 +71,55 @@ def main(state_file: str) -> int:
 
 
 def run_and_terminate(tmp_path: Path) -> tuple[int, dict[str, Any], str, float]:
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    """Start :func:`main` in a subprocess, SIGTERM it once RUNNING; (code, report, stderr, s)."""
+    root = str(Path(__file__).resolve().parents[2])
     state_file = tmp_path / "estimates.json"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "tests.sil.test_daemon_sigterm", str(state_file)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-        cwd=env["PYTHONPATH"])
+    stderr_path = tmp_path / "stderr.txt"
+    lines: queue.Queue[str | None] = queue.Queue()
+    with stderr_path.open("w") as stderr:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tests.sil.test_daemon_sigterm", str(state_file)],
+            stdout=subprocess.PIPE, stderr=stderr, text=True, cwd=root,
+            env={**os.environ, "PYTHONPATH": root})
+    assert proc.stdout is not None
+    stdout = proc.stdout
+
+    def read_lines() -> None:
+        for text in stdout:
+            lines.put(text)
+        lines.put(None)
+
+    reader = threading.Thread(target=read_lines, daemon=True)
+    reader.start()
     try:
-        assert proc.stdout is not None
-        deadline_s = time.monotonic() + READY_TIMEOUT_S
-        line = ""
-        while not line.startswith("RUNNING"):
-            line = proc.stdout.readline()
-            assert line or proc.poll() is None, f"subprocess ended: {proc.stderr.read()}"  # type: ignore[union-attr]
-            assert time.monotonic() < deadline_s, "subprocess did not start in time"
+        line: str | None = ""
+        while line is not None and not line.startswith("RUNNING"):
+            line = lines.get(timeout=READY_TIMEOUT_S)
+        assert line is not None, f"subprocess ended early: {stderr_path.read_text()}"
         assert line.split()[1:] == ["holding", "active"]
         sent_s = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=EXIT_TIMEOUT_S)
+        code = proc.wait(timeout=EXIT_TIMEOUT_S)
         took_s = time.monotonic() - sent_s
+        reader.join(timeout=EXIT_TIMEOUT_S)
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
-    report = json.loads(out.strip().splitlines()[-1])
+            proc.wait()
+        stdout.close()
+    rest = []
+    while (text := lines.get_nowait()) is not None:
+        rest.append(text)
+    report = json.loads(rest[-1])
     assert json.loads(state_file.read_text()) == {"kind": "pid", "params": {}}
-    return proc.returncode, report, err, took_s
+    return code, report, stderr_path.read_text(), took_s
 
 
 def test_sigterm_stops_the_loop_and_shuts_the_valve_down(tmp_path: Path) -> None:
     code, report, err, took_s = run_and_terminate(tmp_path)
     assert code == 0, err
     assert took_s < EXIT_TIMEOUT_S
-    assert report["cycles"] > RUNNING_AFTER_CYCLES
+    assert report["cycles"] >= RUNNING_AFTER_CYCLES  # SIGTERM may land in that cycle
     assert report["axis_state"] == "holding"  # stopped from HOLDING, not through a fault
     # the last cycle still commanded the valve; then the safe state, DISABLED, NMT stop
     assert report["last_exchange"] == "command"
