@@ -20,9 +20,10 @@ reversals.
 
 Default bandwidth (:func:`default_bandwidth_rad_s`): ``min(100 rad/s, 0.5 / T)``.
 At 1 kHz 100 rad/s, a third of the ~300 rad/s oil-column mode: measured on the
-hydraulic plant (benchmarks/tune_control.py), 200 rad/s let the velocity feedback
-excite that mode on the heavier changed plant (sine-20mm with mass x3: 399 um max
-error with tuned-1ms at 200 rad/s, 190 um at 100 rad/s, nominal figures within 10 %).
+hydraulic plant with tuned-1ms, 200 rad/s lets the velocity feedback excite that mode
+on the heavier changed plant (mass x3: sine-20mm max error 487 um at 200 rad/s, 211 um
+at 100 rad/s; fast-100mm 63 vs 42 um), while gaining only 11-15 % on the nominal plant
+(sine 84 vs 94 um, fast 14 vs 17 um).
 At 10 Hz 5 rad/s (``theta = 0.61``): the paper's gains in the mm-percent reading have
 ``K_D Kv ~ 9``, and a velocity loop sampled at 100 ms is unstable for ``K_D Kv > 1``
 on a near-raw difference (15 rad/s diverged; 5 rad/s tracks paper-100mm within 74 um).

@@ -11,6 +11,7 @@ ASMC / PID. Usage (from the repository root)::
     PYTHONPATH=. python benchmarks/tune_control.py --quick    # 100 mm moves, fast, sine
     PYTHONPATH=. python benchmarks/tune_control.py --jobs 2
     PYTHONPATH=. python benchmarks/tune_control.py --set 1ms.friction_rate=2000
+    PYTHONPATH=. python benchmarks/tune_control.py --speed    # us per update(), no plant
 
 ``--set`` changes a field of ``TUNING_1MS`` / ``TUNING_100MS`` (asmcd.control.presets)
 for the run, ``--pid-set hydraulic_ratio=8`` a field of the PID rule (``PidRule``), to
@@ -81,6 +82,53 @@ def _run(job: tuple[str, str, str, bool, list[str]]) -> dict[str, Any]:
     return row
 
 
+def speed(cycles: int = 200_000) -> None:
+    """Microseconds per call of the hot-path methods (best of 5 runs of ``cycles`` calls)."""
+    import math
+    import time
+
+    from asmcd.control import make_controller
+    from asmcd.estimate import VelocityEstimator
+
+    def best(fn: Any) -> float:
+        times = []
+        for _ in range(5):
+            started = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - started)
+        return min(times) / cycles * 1e6
+
+    def drive(controller: Any) -> Any:
+        update = controller.update
+
+        def loop() -> None:
+            for k in range(cycles):
+                t = k * 1e-3
+                update(0.1 + 0.02 * math.sin(t), 0.02 * math.cos(t), -0.02 * math.sin(t),
+                       0.1 + 0.02 * math.sin(t) + 1e-6, 0.02 * math.cos(t))
+        return loop
+
+    def baseline() -> None:
+        for k in range(cycles):
+            t = k * 1e-3
+            (0.1 + 0.02 * math.sin(t), 0.02 * math.cos(t), -0.02 * math.sin(t),
+             0.1 + 0.02 * math.sin(t) + 1e-6, 0.02 * math.cos(t))
+
+    est = VelocityEstimator(1e-3, 5e-6)
+    est.reset(0.1)
+
+    def estimate() -> None:
+        update = est.update
+        for k in range(cycles):
+            update(0.1 + 1e-6 * k, k * 1e-3)
+
+    loop_us = best(baseline)
+    print(f"argument generation {loop_us:.3f} us per cycle (subtracted below)")
+    for kind in ("asmc", "pid"):
+        print(f"{kind} update: {best(drive(make_controller(kind, 1e-3))) - loop_us:.3f} us")
+    print(f"estimator update: {best(estimate):.3f} us")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
@@ -89,7 +137,11 @@ def main() -> int:
     parser.add_argument("--set", action="append", default=[], metavar="PERIOD.FIELD=VALUE")
     parser.add_argument("--pid-set", action="append", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--speed", action="store_true", help="time the hot-path calls only")
     args = parser.parse_args()
+    if args.speed:
+        speed()
+        return 0
     args.set += [f"pid.{item}" for item in args.pid_set]
     _apply_sets(args.set)
     targets = {label: (max_m, final_m) for label, _, _, max_m, final_m, _ in CASES}

@@ -476,7 +476,7 @@ class PidRule:
     hydraulic_ratio: float = 10.0
     """Position-loop bandwidth at most omega_h / this (stays below the oil-column mode)."""
     sampling_ratio: float = 0.5
-    """... and at most this / period (a discrete pole at ~0.6 for a velocity plant)."""
+    """... and at most this / period (discrete pole ~0.5 on the velocity plant)."""
     integral_ratio: float = 4.0
     """Integral corner = loop bandwidth / this."""
     derivative_ratio: float = 0.0
@@ -491,10 +491,11 @@ def pid_gains(period_s: float, rig: RigNumbers = NOMINAL_RIG,
     The plant is nearly a velocity source ``x' = Kv u`` behind the spool lag, so:
     ``ff1 = (1/Kv+ + 1/Kv-) / 2`` (velocity feed-forward), ``ff2 = ff1 (2 zeta /
     omega_v + T/2)`` (the spool lag and the half-period delay of the zero-order hold),
-    ``omega_c = min(omega_h / hydraulic_ratio,
-    sampling_ratio / period_s)``, ``p_gain = omega_c * ff1`` (closed loop pole at
-    ``omega_c`` for the velocity plant), ``i_gain = p_gain * omega_c /
-    integral_ratio``, ``d_gain = derivative_ratio * p_gain / omega_h``.
+    ``omega_c = min(omega_h / hydraulic_ratio, sampling_ratio / period_s)``,
+    ``p_gain = omega_c * ff1`` (closed loop pole at ``omega_c`` for the velocity plant),
+    ``i_gain = p_gain * omega_c / integral_ratio``, ``d_gain = derivative_ratio * p_gain /
+    omega_h``. The defaults are the textbook choices (a decade below the oil-column
+    mode, the PI corner a factor 4 below the crossover), not fitted to the plant.
     """
     ff1 = rig.mean_inverse_velocity_gain_s_per_m
     omega_c = min(rig.hydraulic_natural_frequency_rad_s / rule.hydraulic_ratio,
@@ -555,13 +556,21 @@ def asmc_tuned_values(period_s: float, tuning: AsmcTuning,
                       rig: RigNumbers = NOMINAL_RIG) -> dict[str, Any]:
     """ASMC configuration values for a rig and a period from the named numbers of a tuning.
 
-    Structure (each part measured to matter on the hydraulic plant, see
-    benchmarks/tune_control.py): desired-compensation regressor; eta from the sign of
-    x_d' with a boundary layer; the velocity-asymmetry extension (Kv+ != Kv-);
-    initial estimates from the rig: ``d^ = (1/Kv+ + 1/Kv-)/2``,
-    ``d^a = (1/Kv+ - 1/Kv-)/2``, ``m^ = d^ (2 zeta/omega_v + T/2)`` (spool lag and the
-    half-period delay of the zero-order hold), F^c = 0; ``m^`` not adapted (adapting it
-    changed no figure by more than 2 %).
+    Structure, with what switching each part off did to tuned-1ms (max error, um, on
+    fast-100mm / sine-20mm / sine-20mm changed plant / paper-100mm-1khz / the same on
+    the changed plant; all on: 16.7 / 93.8 / 211 / 3.7 / 26.0; benchmarks/tune_control.py
+    for the method):
+
+    * desired-compensation regressor -- off, ``d^ x_r' = d^ (x_d' - lambda e)`` adds
+      ``d^ lambda`` (~15 000 per m) to the position gain: every run diverges;
+    * the velocity-asymmetry extension (Kv+ != Kv-) -- off: 49 / 118 / 270 / 4.1 / 25.7;
+    * the adaptation dead zone -- off: 23 / 95 / 209 / 8.7 / 29.9 (hunting at rest);
+    * eta from the sign of x_d' with a boundary layer (off: 27.7 on the last, others
+      equal); the saturation freeze never acts on these runs (no saturation);
+    * initial estimates from the rig: ``d^ = (1/Kv+ + 1/Kv-)/2``,
+      ``d^a = (1/Kv+ - 1/Kv-)/2``, ``m^ = d^ (2 zeta/omega_v + T/2)`` (spool lag and the
+      half-period delay of the zero-order hold), F^c = 0; ``m^`` is not adapted
+      (``gamma_m lambda = 1.7e4`` moved the figures by 4 % at most, both ways).
     """
     d_nominal = rig.mean_inverse_velocity_gain_s_per_m
     lam = tuning.bandwidth_rad_s * d_nominal / tuning.k_d

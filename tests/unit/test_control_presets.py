@@ -20,7 +20,12 @@ from asmcd.control import (
     resolve_preset,
     rig_numbers,
 )
-from asmcd.control.presets import PAPER_GAINS, velocity_gains_m_per_s
+from asmcd.control.presets import (
+    PAPER_GAINS,
+    AsmcTuning,
+    asmc_tuned_values,
+    velocity_gains_m_per_s,
+)
 from asmcd.errors import ConfigError
 
 
@@ -175,3 +180,42 @@ def test_pid_rule_is_a_function_of_the_rig_and_the_period() -> None:
     assert slow["p_gain"] == pytest.approx(5.0 * inverse_kv)
     assert make_controller("pid", 0.1).config.p_gain == pytest.approx(  # type: ignore[attr-defined]
         slow["p_gain"])
+
+
+def test_gamma_list_override_sets_the_diagonal() -> None:
+    ctl = make_controller("asmc", 0.1, "paper", {"gamma": [1, 2.0, 3, 4]})
+    assert isinstance(ctl, AsmcController)
+    c = ctl.config
+    assert (c.gamma_m, c.gamma_d, c.gamma_fc_pos, c.gamma_fc_neg) == (1.0, 2.0, 3.0, 4.0)
+
+
+@pytest.mark.parametrize(("overrides", "key"), [
+    ({"gamma": [1.0, 2.0, 3.0]}, "controller.gamma"),
+    ({"gamma": "1 2 3 4"}, "controller.gamma"),
+    ({"gamma": [1.0, 2.0, "x", 4.0]}, "controller.gamma[2]"),
+    ({"gamma": [1.0, 2.0, 3.0, 4.0], "gamma_d": 5.0}, "controller.gamma_d"),
+    ({"gamma": [1.0, -2.0, 3.0, 4.0]}, "controller.gamma_d"),
+])
+def test_bad_gamma_lists_name_the_key(overrides: dict[str, Any], key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        make_controller("asmc", 0.1, "paper", overrides)
+    assert info.value.key == key
+
+
+def test_tuned_values_follow_their_named_numbers() -> None:
+    tuning = AsmcTuning(bandwidth_rad_s=30.0, k_d=0.1, friction_rate=1000.0,
+                        velocity_rate=2.0e5, offset_rate=50.0, dead_zone_m=3e-6)
+    values = asmc_tuned_values(0.002, tuning)
+    d_nominal = NOMINAL_RIG.mean_inverse_velocity_gain_s_per_m
+    lam = values["lambda_per_s"]
+    assert values["k_d"] * lam == pytest.approx(30.0 * d_nominal)
+    assert values["gamma_fc_pos"] * lam == pytest.approx(1000.0)
+    assert values["gamma_d"] * lam == values["gamma_d_asym"] * lam == pytest.approx(2.0e5)
+    assert values["gamma_offset"] * lam == pytest.approx(50.0)
+    assert values["rest_offset"] is True
+    assert values["adapt_dead_zone_m_per_s"] == pytest.approx(3e-6 * lam)
+    assert values["m_hat_init"] == pytest.approx(d_nominal * (NOMINAL_RIG.valve_lag_s + 0.001))
+    assert values["d_asym_hat_init"] < 0.0          # retracting is slower: larger 1/Kv
+    AsmcConfig(**values).validate()
+    assert "rest_offset" not in asmc_tuned_values(0.002, dataclasses.replace(tuning,
+                                                                             offset_rate=0.0))
