@@ -539,6 +539,8 @@ class Axis:
             causes.append(f"encoder: {self._last_sample_status}")
         if valve is None or valve.fault is not None:
             causes.append(f"valve: {valve.fault if valve else 'no status'}")
+            # a fault the driver latched (heartbeat, EMCY, bus) is acknowledged there too
+            self.valve_reset_requested = valve is not None
         if valve is not None and valve.state.is_fault:
             causes.append(f"valve in {valve.state.value}")
             self.valve_reset_requested = True

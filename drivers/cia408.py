@@ -324,6 +324,7 @@ class Cia408Valve(Valve):
         self._eds = eds
         self._cob = p.CobIds.for_node(s.node_id, s.master_node_id, s.rpdo_number,
                                       s.tpdo_number, **dict(s.cob_ids))
+        self._last_control_word = 0
         self._rpdo_layout = self._layout("rpdo_mapping", s.rpdo_mapping)
         self._tpdo_layout = self._layout("tpdo_mapping", s.tpdo_mapping)
         required = [o.device_type, o.status_word, o.control_word, o.device_mode, o.control_mode,
@@ -465,10 +466,16 @@ class Cia408Valve(Valve):
     def reset_fault(self, now_s: float) -> None:
         """Acknowledge a valve fault: one PDO with control word HOLD + R (a rising edge of bit 3).
 
-        Every other frame has bit 3 clear, so each call is one edge. A valve whose fault
-        cause is gone goes to HOLD (or DISABLED); the next :meth:`command` re-activates it.
-        Clears the driver's latched fault; a cause still present is latched again by poll().
+        The valve resets only on a rising edge, so when the previous frame already had
+        bit 3 set this call sends HOLD with bit 3 clear instead: calls made cycle after
+        cycle (a reset pending until its cause clears) alternate, and every second one
+        is a new edge. A valve whose fault cause is gone goes to HOLD (or DISABLED); the
+        next :meth:`command` re-activates it. An edge clears the driver's latched fault;
+        a cause still present is latched again by poll().
         """
+        if self._last_control_word & p.CONTROL_WORD_RESET_FAULT:
+            self._send_setpoint(p.CONTROL_WORD_HOLD, 0)
+            return
         self._send_setpoint(p.CONTROL_WORD_HOLD | p.CONTROL_WORD_RESET_FAULT, 0)
         self._fault = None
         self._status_dirty = True
@@ -530,6 +537,7 @@ class Cia408Valve(Valve):
     # --- per-cycle helpers -----------------------------------------------------------------
 
     def _send_setpoint(self, control_word: int, setpoint_raw: int) -> None:
+        self._last_control_word = control_word
         data = self._rpdo_msg.data
         self._cw_struct.pack_into(data, self._cw_offset, control_word)
         self._sp_struct.pack_into(data, self._sp_offset, setpoint_raw)

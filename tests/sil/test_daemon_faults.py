@@ -248,10 +248,6 @@ def test_encoder_driver_error_in_the_cycle_becomes_an_encoder_fault(
     assert_recovers(stack)
 
 
-DRIVER_LATCH_NOT_RESET = (
-    "Axis._progress_reset asks for a valve reset only when the valve state is a fault "
-    "state; a fault latched by the driver itself (heartbeat, TPDO, EMCY without a fault "
-    "state) is cleared only by Cia408Valve.reset_fault, which is then never called")
 
 
 # --- valve -----------------------------------------------------------------------------------
@@ -277,10 +273,6 @@ def test_valve_emcy_faults_in_the_cycle_it_arrives_and_names_the_code(stack: Sil
     assert_recovers(stack)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a pending reset repeats Cia408Valve.reset_fault every cycle with control word "
-    "HOLD|R and no frame in between with bit 3 clear: only the first is a rising edge, "
-    "so a valve whose cause clears while the reset is pending never sees a second edge"))
 def test_valve_fault_reset_succeeds_when_the_cause_clears_while_the_reset_is_pending(
         stack: SilStack) -> None:
     inject_and_detect(stack, lambda s: s.emulator.raise_fault(latched=True), 5)
@@ -307,7 +299,6 @@ def test_valve_heartbeat_loss_faults_within_the_heartbeat_timeout(stack: SilStac
     assert error is not None and "heartbeat lost" in error
 
 
-@pytest.mark.xfail(strict=True, reason=DRIVER_LATCH_NOT_RESET)
 def test_valve_heartbeat_fault_can_be_reset_once_heartbeats_resume(stack: SilStack) -> None:
     inject_and_detect(stack, lambda s: s.emulator.stop_heartbeats(), 60)
     stack.run_cycles(5)
@@ -330,7 +321,6 @@ def test_silent_valve_faults_within_the_status_timeout(stack: SilStack) -> None:
     assert error is not None and "TPDO" in error
 
 
-@pytest.mark.xfail(strict=True, reason=DRIVER_LATCH_NOT_RESET)
 def test_silent_valve_fault_can_be_reset_once_status_frames_resume(stack: SilStack) -> None:
     inject_and_detect(stack, lambda s: s.emulator.go_silent(), 60)
     stack.emulator.go_silent(False)
