@@ -48,6 +48,7 @@ at 10 Hz velocity error RMS 1.8 um/s, position error max 0.99 um.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from asmcd.errors import ConfigError
 
@@ -55,6 +56,8 @@ MAX_BANDWIDTH_RAD_S = 100.0
 """Upper bound of the default bandwidth (a third of the oil-column mode of the rig)."""
 BANDWIDTH_PERIODS = 0.5
 """Default bandwidth at slow rates: this many radians per loop period."""
+OPTIONS = ("bandwidth_rad_s",)
+"""The keyword options of :class:`VelocityEstimator`."""
 
 
 def default_bandwidth_rad_s(period_s: float) -> float:
@@ -77,10 +80,18 @@ class VelocityEstimator:
                  "_velocity", "bandwidth_rad_s", "invalid_count", "period_s", "resolution_m",
                  "stale_count")
 
-    def __init__(self, period_s: float, resolution_m: float, *,
-                 bandwidth_rad_s: float | None = None) -> None:
+    def __init__(self, period_s: float, resolution_m: float, **options: Any) -> None:
+        """``options``: ``bandwidth_rad_s`` (default :func:`default_bandwidth_rad_s`).
+
+        An unknown option or a bad value is a ConfigError naming ``estimator.<key>``, so
+        the options can come straight from a configuration table.
+        """
         self.period_s = _positive("estimator.period_s", period_s)
         self.resolution_m = _positive("estimator.resolution_m", resolution_m)
+        unknown = sorted(set(options) - set(OPTIONS))
+        if unknown:
+            raise ConfigError(f"estimator.{unknown[0]}", f"unknown option; known: {list(OPTIONS)}")
+        bandwidth_rad_s = options.get("bandwidth_rad_s")
         self.bandwidth_rad_s = (default_bandwidth_rad_s(self.period_s) if bandwidth_rad_s is None
                                 else _positive("estimator.bandwidth_rad_s", bandwidth_rad_s))
         self._omega = self.bandwidth_rad_s

@@ -10,6 +10,7 @@ ASMC / PID. Usage (from the repository root)::
     PYTHONPATH=. python benchmarks/tune_control.py            # everything, ~2 min
     PYTHONPATH=. python benchmarks/tune_control.py --quick    # 100 mm moves, fast, sine
     PYTHONPATH=. python benchmarks/tune_control.py --jobs 2
+    PYTHONPATH=. python benchmarks/tune_control.py --delay    # command one period late
     PYTHONPATH=. python benchmarks/tune_control.py --set 1ms.friction_rate=2000
     PYTHONPATH=. python benchmarks/tune_control.py --speed    # us per update(), no plant
 
@@ -63,8 +64,8 @@ def _apply_sets(sets: list[str]) -> None:
         for name, preset in presets.PRESETS["pid"].items()}
 
 
-def _run(job: tuple[str, str, str, bool, list[str]]) -> dict[str, Any]:
-    label, name, preset, changed, sets = job
+def _run(job: tuple[str, str, str, bool, list[str], bool]) -> dict[str, Any]:
+    label, name, preset, changed, sets, delay = job
     _apply_sets(sets)
     row: dict[str, Any] = {"case": label, "plant": "changed" if changed else "nominal"}
     for kind in ("asmc", "pid"):
@@ -74,6 +75,8 @@ def _run(job: tuple[str, str, str, bool, list[str]]) -> dict[str, Any]:
                                                      preset=preset, overrides={}))
         if changed:
             scenario = scenario.with_changes(rig_overrides=changed_plant_overrides(scenario))
+        if delay:
+            scenario = scenario.with_changes(computation_delay=True)
         result = run_scenario(scenario)
         row[kind] = {"max_um": result.overall.max_abs_error_m * 1e6,
                      "final_um": result.overall.final_abs_error_m * 1e6,
@@ -137,6 +140,8 @@ def main() -> int:
     parser.add_argument("--set", action="append", default=[], metavar="PERIOD.FIELD=VALUE")
     parser.add_argument("--pid-set", action="append", default=[], metavar="FIELD=VALUE")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--delay", action="store_true",
+                        help="one period of computation delay in every run")
     parser.add_argument("--speed", action="store_true", help="time the hot-path calls only")
     args = parser.parse_args()
     if args.speed:
@@ -145,7 +150,7 @@ def main() -> int:
     args.set += [f"pid.{item}" for item in args.pid_set]
     _apply_sets(args.set)
     targets = {label: (max_m, final_m) for label, _, _, max_m, final_m, _ in CASES}
-    jobs = [(label, name, preset, changed, args.set)
+    jobs = [(label, name, preset, changed, args.set, args.delay)
             for label, name, preset, _, _, quick in CASES if quick or not args.quick
             for changed in ((False,) if args.nominal_only else (False, True))]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:

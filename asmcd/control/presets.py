@@ -609,11 +609,13 @@ against breakaway friction at rest; F^c may go to -0.01 because on a valve it
 absorbs a null bias of either sign."""
 
 TUNING_100MS = AsmcTuning(
-    bandwidth_rad_s=7.8, k_d=1.0, friction_rate=20.0, velocity_rate=1.0e4,
-    offset_rate=20.0, dead_zone_m=2.0e-6)
-"""10 Hz: bandwidth 0.78 / T (discrete pole of the velocity plant near 0.2..0.4 over
-Kv = 0.2..0.29 m/s); the rest offset learns the spool offset that stops leakage
-creep, which the slow loop otherwise only finds through a position error."""
+    bandwidth_rad_s=5.5, k_d=0.1, friction_rate=20.0, velocity_rate=1.0e4,
+    offset_rate=20.0, dead_zone_m=4.0e-6)
+"""10 Hz: bandwidth 0.55 / T (discrete pole of the velocity plant 0.4..0.6 over
+Kv = 0.2..0.29 m/s), chosen to stay stable with one period of computation delay
+(0.78 / T tracked 15 % better without delay but diverged with it; the PID rule's
+0.5 / T holds); the rest offset learns the spool offset that stops leakage creep,
+which the slow loop otherwise only finds through a position error."""
 
 
 def _asmc_presets() -> dict[str, Preset]:

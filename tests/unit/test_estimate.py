@@ -123,6 +123,10 @@ def test_default_bandwidth_follows_the_period() -> None:
     ({"period_s": 0.001, "resolution_m": -1.0}, "estimator.resolution_m"),
     ({"period_s": 0.001, "resolution_m": COUNT_M, "bandwidth_rad_s": math.inf},
      "estimator.bandwidth_rad_s"),
+    ({"period_s": 0.001, "resolution_m": COUNT_M, "bandwidth_rad_s": "fast"},
+     "estimator.bandwidth_rad_s"),
+    ({"period_s": 0.001, "resolution_m": COUNT_M, "bandwith_rad_s": 50.0},
+     "estimator.bandwith_rad_s"),
 ])
 def test_bad_options_name_the_key(kwargs: dict[str, float], key: str) -> None:
     with pytest.raises(ConfigError) as info:
