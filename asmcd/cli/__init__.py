@@ -23,6 +23,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from asmcd.cli.client import add_client_parsers
+from asmcd.cli.inspect import add_inspect_parsers
 from asmcd.cli.service import add_service_parsers
 from asmcd.cli.sim import add_sim_parser
 from asmcd.errors import AsmcdError, ConfigError
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_service_parsers(subparsers)
     add_client_parsers(subparsers)
     add_sim_parser(subparsers)
+    add_inspect_parsers(subparsers)
     return parser
 
 
