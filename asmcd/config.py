@@ -76,6 +76,13 @@ class SocketSettings:
 
 
 @dataclass(frozen=True, slots=True)
+class CaptureSettings:
+    """``[capture]``: ``can_file`` records the valve's CAN bus (suffix: .blf, .asc, .log)."""
+
+    can_file: Path | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class DaemonConfig:
     loop: LoopSettings
     encoder: DriverSettings
@@ -87,6 +94,7 @@ class DaemonConfig:
     logging: LoggingSettings
     socket: SocketSettings
     source: str = field(default="<mapping>")
+    capture: CaptureSettings = field(default_factory=CaptureSettings)
 
     def summary(self) -> dict[str, Any]:
         """What the start-up log line shows: the settings a rig engineer checks first."""
@@ -184,6 +192,16 @@ def _socket(table: Table) -> SocketSettings:
     return SocketSettings(path=Path(path) if path else None, group=group, mode=mode)
 
 
+def _capture(table: Table) -> CaptureSettings:
+    from asmcd.capture import check_capture_path
+
+    can_file = table.optional_text("can_file")
+    settings = CaptureSettings(
+        can_file=check_capture_path(can_file, table.key("can_file")) if can_file else None)
+    table.finish()
+    return settings
+
+
 def config_from_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> DaemonConfig:
     """Validate a parsed TOML document; drivers' own keys are checked by :func:`check`."""
     root = Table(data)
@@ -199,6 +217,7 @@ def config_from_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> D
         logging=_logging(root.table("logging")),
         socket=_socket(root.table("socket")),
         source=source,
+        capture=_capture(root.table("capture")),
     )
     root.finish()
     return config

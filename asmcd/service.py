@@ -40,6 +40,7 @@ from asmcd.axis import (
     RunProgram,
     Stop,
 )
+from asmcd.capture import CanCapture
 from asmcd.clock import Clock
 from asmcd.commands import CommandError, CommandServer, Request
 from asmcd.config import DaemonConfig
@@ -69,6 +70,7 @@ class Service:
             on_report=self._telemetry_report)
         if self.telemetry is not None:
             self.daemon.cycle.recorder = self.telemetry.recorder
+        self.capture: CanCapture | None = None
         self.server: CommandServer | None = None
         if config.socket.path is not None:
             self.server = CommandServer(config.socket.path, self.handle, group=config.socket.group,
@@ -193,6 +195,9 @@ class Service:
         :meth:`housekeeping_step` itself.
         """
         log.info("starting", **self.config.summary())
+        self.capture = CanCapture.from_config(self.config, self.run_id)
+        if self.capture is not None:
+            self.capture.start()  # before the valve's bring-up, to record it; never fatal
         self.daemon.start()
         if self.telemetry is not None:
             self.telemetry.start()
@@ -223,6 +228,8 @@ class Service:
             self._log_events()
         if self.server is not None:
             self.server.close()
+        if self.capture is not None:
+            self.capture.stop()
         if self.telemetry is not None:
             self.telemetry.close()
             log.info("telemetry_closed", **self.telemetry.stats())

@@ -58,6 +58,8 @@ def add_service_parsers(subparsers: Any) -> None:
     rig.add_argument("--step", type=positive_float, default=0.001, metavar="S",
                      help="plant integration period in real time (default 1 ms)")
     rig.add_argument("--status-interval", type=positive_float, default=5.0, metavar="S")
+    rig.add_argument("--capture", type=Path, metavar="FILE",
+                     help="record the CAN bus to FILE (.blf, .asc or candump .log, by suffix)")
     rig.set_defaults(handler=_rig)
 
 
@@ -130,6 +132,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _rig(args: argparse.Namespace) -> int:
     from asmcd import logs
+    from asmcd.capture import CanCapture
     from asmcd.sim.params import load_rig_params
     from asmcd.sim.plant import make_plant
     from asmcd.sim.rig import RealtimeRig
@@ -137,6 +140,8 @@ def _rig(args: argparse.Namespace) -> int:
     interface, sep, channel = args.can.partition(":")
     if not sep or not interface or not channel:
         raise ConfigError("--can", f"expected INTERFACE:CHANNEL, got {args.can!r}")
+    capture = (CanCapture(args.capture, interface=interface, channel=channel)
+               if args.capture is not None else None)
     logs.configure(fmt="auto")
     log = structlog.get_logger("asmcd.rig")
     params = load_rig_params(path=args.plant) if args.plant else load_rig_params()
@@ -164,11 +169,15 @@ def _rig(args: argparse.Namespace) -> int:
 
     reporter = threading.Thread(target=report, daemon=True)
     reporter.start()
+    if capture is not None:
+        capture.start()
     try:
         rig.run()
     finally:
         done.set()
         log.info("rig_stopped", **rig.status())
+        if capture is not None:
+            capture.stop()
         rig.close()
     print("rig stopped", file=sys.stderr)
     return 0
