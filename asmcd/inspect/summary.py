@@ -173,7 +173,7 @@ def summarize(inputs: RunInputs, *, data: TelemetryData | None = None, node_id: 
     if data is not None and not len(data):
         notes.append("telemetry: the files hold no rows")
     t0_s = _t0(tel, records)
-    moves = _moves(events, tel, period_s)
+    moves = _moves(_log_moves(records), tel, period_s)
     valve_node = node_id if node_id is not None else _int_or_none(config.get("valve_node_id"))
     can = [summarize_capture(path, node_id=valve_node, frames=frames).as_json()
            for path in inputs.captures]
@@ -184,7 +184,7 @@ def summarize(inputs: RunInputs, *, data: TelemetryData | None = None, node_id: 
                 "captures": [str(p) for p in inputs.captures]},
         t0_s=t0_s, period_s=period_s,
         start=_start(events, header), end=_end(events, records, inputs, tel),
-        config=config, programs=_programs(events),
+        config=config, programs=_programs(records),
         moves=moves, states=_states(events, tel), faults=_faults(events, tel, period_s),
         timing=_timing(events, tel), estimates=_estimates(events, tel),
         encoder=tel.encoder() if tel else {}, valve=tel.valve() if tel else {},
@@ -248,15 +248,14 @@ def _end(events: Mapping[str, list[Record]], records: Sequence[Record], inputs: 
     return out
 
 
-def _programs(events: Mapping[str, list[Record]]) -> list[dict[str, Any]]:
-    programs = [{"program": i + 1, **_fields(r)} for i, r in enumerate(events.get("program_start",
-                                                                              []))]
-    done = events.get("program_done", [])
-    for program in programs:
-        t_start = _float(program.get("t_s"))
-        match = next((d for d in done if _float(d.get("t_s")) >= t_start), None)
-        if match is not None:
-            program["done"] = _fields(match)
+def _programs(records: Sequence[Record]) -> list[dict[str, Any]]:
+    """Each ``program_start`` with the ``program_done`` that followed it, in log order."""
+    programs: list[dict[str, Any]] = []
+    for record in records:
+        if record["event"] == "program_start":
+            programs.append({"program": len(programs) + 1, **_fields(record)})
+        elif record["event"] == "program_done" and programs and "done" not in programs[-1]:
+            programs[-1]["done"] = _fields(record)
     return programs
 
 
@@ -271,18 +270,28 @@ class _LogMove:
     figures: MoveFigures
 
 
-def _log_moves(events: Mapping[str, list[Record]]) -> list[_LogMove]:
-    """The log's moves, each tied to its program (the last program_start before it)."""
-    starts = sorted(_float(r.get("t_s")) for r in events.get("program_start", []))
+def _log_moves(records: Sequence[Record]) -> list[_LogMove]:
+    """The log's moves in log order, each tied to the last ``program_start`` before it.
+
+    Log order, not time, decides: a quick stop ends a move and a new program may start
+    in the same cycle (same ``t_s``), and the axis queues the two in that order.
+    """
     moves: list[_LogMove] = []
-    previous_done: dict[int, float] = {}
-    for record in events.get("move_done", []):
+    program = 0
+    program_t = math.nan
+    previous_done = math.nan
+    for record in records:
+        event = record["event"]
+        if event == "program_start":
+            program += 1
+            program_t = previous_done = _float(record.get("t_s"))
+            continue
+        if event != "move_done":
+            continue
         t_done = _float(record.get("t_s"))
-        program = int(np.searchsorted(np.asarray(starts), t_done, side="right")) if starts else 0
         index = int(record.get("index", -1))
-        t_start = previous_done.get(program, starts[program - 1] if program else math.nan) \
-            if index > 0 else (starts[program - 1] if program else math.nan)
-        previous_done[program] = t_done
+        t_start = program_t if index == 0 else previous_done
+        previous_done = t_done
         moves.append(_LogMove(
             program, index, t_start, t_done, _float(record.get("to_m")),
             bool(record.get("completed")),
@@ -593,9 +602,8 @@ def _agree(log: MoveFigures, tel: MoveFigures) -> bool:
             and _close(log.final_error_m, tel.final_error_m))
 
 
-def _moves(events: Mapping[str, list[Record]], tel: _Telemetry | None,
+def _moves(logged: list[_LogMove], tel: _Telemetry | None,
            period_s: float | None) -> list[MoveSummary]:
-    logged = _log_moves(events)
     out: list[MoveSummary] = []
     matched: set[int] = set()
     if tel is not None:

@@ -259,3 +259,36 @@ def test_holding_rows_between_programs_are_no_move(tmp_path: Path) -> None:
     run.write_telemetry(tmp_path)
     (move,) = inspect_paths([tmp_path]).moves
     assert move.figures.cycles == 10
+
+
+def test_a_move_ended_in_the_cycle_a_new_program_starts_stays_with_its_program(
+        tmp_path: Path) -> None:
+    run = RunBuilder()
+    figures = {"cycles": 10, "max_abs_error_m": 1e-4, "rms_error_m": 5e-5,
+               "final_error_m": 1e-5}
+    run.log("program_start", t_s=1.0, moves=2)
+    run.log("move_done", t_s=1.5, index=0, to_m=0.07, completed=True, **figures)
+    run.log("move_done", t_s=2.0, index=1, to_m=0.05, completed=False, **figures)  # quick stop
+    run.log("program_start", t_s=2.0, moves=1)  # ... and a new program, same cycle
+    run.log("move_done", t_s=2.5, index=0, to_m=0.06, completed=True, **figures)
+    summary = inspect_paths([run.write_log(tmp_path / "asmcd.log")])
+    assert [(m.program, m.index, m.t_start_s) for m in summary.moves] == [
+        (1, 0, 1.0), (1, 1, 1.5), (2, 0, 2.0)]
+
+
+def test_journal_lines_of_other_units_in_the_runs_span_are_shown(tmp_path: Path) -> None:
+    from tests.unit.test_inspect_support import journal_entry, json_line
+
+    ours = [json_line({"event": e}, "run-k", 1.7e9 + i) for i, e in enumerate(
+        ["starting", "ready"])]
+    lines = [journal_entry(line, 1.7e9 + i) for i, line in enumerate(ours)]
+    lines.append(journal_entry("asmcd.service: Main process exited, code=killed, status=9/KILL",
+                               1.7e9 + 5, unit="init.scope"))
+    lines.append(journal_entry("unrelated, before the run", 1.7e9 - 100, unit="init.scope"))
+    path = tmp_path / "journal.json"
+    path.write_text("\n".join(lines) + "\n")
+    summary = inspect_paths([path])
+    assert [j["message"] for j in summary.journal] == [
+        "asmcd.service: Main process exited, code=killed, status=9/KILL"]
+    assert summary.end["clean"] is False
+    assert "status=9/KILL" in render_text(summary)
