@@ -238,6 +238,7 @@ def check(config: DaemonConfig) -> list[str]:
     naming the key on the first invalid value.
     """
     from asmcd.control import make_controller, resolve_preset
+    from asmcd.estimate import VelocityEstimator
     from drivers.base import encoder_class, valve_class
     from drivers.errors import DriverError
 
@@ -264,6 +265,7 @@ def check(config: DaemonConfig) -> list[str]:
         notes.append(f"valve: settings valid, but the device cannot be opened here: {err}")
     make_controller(config.controller.kind, period_s, config.controller.preset,
                     config.controller.overrides)
+    VelocityEstimator(period_s, config.estimator.resolution_m, **dict(config.estimator.options))
     preset = resolve_preset(config.controller.kind, period_s, config.controller.preset)
     notes.append(f"controller: {config.controller.kind}, preset {preset.name}")
     return notes

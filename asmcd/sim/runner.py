@@ -348,11 +348,19 @@ def with_controller(scenario: Scenario, kind: str) -> Scenario:
 
 def compare(scenario: Scenario, *, changed_plant: bool = False,
             rig_overrides: RigOverrides | None = None) -> Comparison:
-    """Run ``scenario`` with ASMC and with PID, on its own plant or the changed one."""
+    """Run ``scenario`` with ASMC and with PID, on its own plant or the changed one.
+
+    Both run their tuned preset nearest the period (tuned against tuned): a scenario
+    naming the ``paper`` preset is compared as the tuned ASMC; ``asmcd sim`` on the
+    scenario itself reports the paper preset's figures.
+    """
     base = scenario.with_changes(rig_overrides=rig_overrides)
     if changed_plant:
         base = base.with_changes(rig_overrides=changed_plant_overrides(base))
     label = "changed" if changed_plant else "nominal"
-    return Comparison(scenario.name, label, run_scenario(with_controller(base, "asmc")),
+    asmc = with_controller(base, "asmc")
+    tuned = resolve_preset("asmc", base.controller.period_s, None).name
+    asmc = asmc.with_changes(preset=tuned)
+    return Comparison(scenario.name, label, run_scenario(asmc),
                       run_scenario(with_controller(base, "pid")))
 
