@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import datetime as dt
 import io
 import json
 import shutil
@@ -144,11 +145,13 @@ def write_run(directory: Path, rows: int) -> None:
         writer.step()
     writer.close()
     written_s = time.perf_counter() - began
+    start = dt.datetime(2024, 1, 31, 12, tzinfo=dt.UTC)
     with open(directory / "asmcd.log", "w") as log:
-        for n, line in enumerate(lines):
+        for line in lines:
+            stamp = start + dt.timedelta(seconds=float(line.get("t_s", 0.0)))
             log.write(json.dumps({**line, "level": "info", "logger": "asmcd",
-                                  "timestamp": f"2024-01-31T12:{n // 3600 % 60:02d}:"
-                                               f"{n % 60:02d}.000000Z", "run": RUN}) + "\n")
+                                  "timestamp": stamp.isoformat().replace("+00:00", "Z"),
+                                  "run": RUN}) + "\n")
     size = sum(p.stat().st_size for p in (directory / "telemetry").glob("*.tlm"))
     print(f"synthesised {rows} rows x {schema.width} columns in {made_s:.1f} s, written in "
           f"{written_s:.1f} s ({size / 1e6:.0f} MB, "

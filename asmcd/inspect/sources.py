@@ -207,10 +207,18 @@ def select_run(sources: Sources, run: str | None = None) -> RunInputs:
     seen: set[tuple[object, ...]] = set()
     log_paths: list[Path] = []
     journal: list[JournalLine] = []
+    per_file: list[tuple[float, list[Record]]] = []
     for log in sources.logs:
         mine = [r for r in log.records if str(r["run"]) == chosen.run]
         if mine:
             log_paths.append(log.path)
+            first = next((t for r in mine if (t := parse_timestamp(r.get("timestamp")))
+                          is not None), math.inf)
+            per_file.append((first, mine))
+        journal.extend(log.journal)
+    # files in time order (rotated logs), lines in file order: the wall clock may step
+    # back (NTP) within a run, the order the daemon wrote in does not
+    for _, mine in sorted(per_file, key=lambda item: item[0]):
         for record in mine:
             key = (record.get("timestamp"), record.get("event"), record.get("t_s"),
                    record.get("level"))
@@ -218,8 +226,6 @@ def select_run(sources: Sources, run: str | None = None) -> RunInputs:
                 continue  # the same line read twice (a file and a journal export of it)
             seen.add(key)
             records.append(record)
-        journal.extend(log.journal)
-    records.sort(key=lambda r: parse_timestamp(r.get("timestamp")) or math.inf)
     journal = _journal_of_run(journal, chosen, runs)
     files = sorted(sources.telemetry.get(chosen.run, []),
                    key=lambda p: (_int(sources.headers[p].get("file_index")),

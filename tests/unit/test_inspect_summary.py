@@ -292,3 +292,20 @@ def test_journal_lines_of_other_units_in_the_runs_span_are_shown(tmp_path: Path)
         "asmcd.service: Main process exited, code=killed, status=9/KILL"]
     assert summary.end["clean"] is False
     assert "status=9/KILL" in render_text(summary)
+
+
+def test_a_wall_clock_step_back_does_not_reorder_the_log(tmp_path: Path) -> None:
+    from tests.unit.test_inspect_support import json_line
+
+    figures = {"cycles": 10, "max_abs_error_m": 1e-4, "rms_error_m": 5e-5,
+               "final_error_m": 1e-5}
+    events = [{"event": "program_start", "t_s": 1.0},
+              {"event": "move_done", "t_s": 1.5, "index": 0, "to_m": 0.07, **figures},
+              {"event": "program_start", "t_s": 2.0},
+              {"event": "move_done", "t_s": 2.5, "index": 0, "to_m": 0.05, **figures}]
+    stamps = [1.7e9, 1.7e9 + 1, 1.7e9 - 3600, 1.7e9 - 3599]  # NTP stepped back an hour
+    path = tmp_path / "asmcd.log"
+    path.write_text("".join(json_line(e, "run-ntp", t) + "\n"
+                            for e, t in zip(events, stamps, strict=True)))
+    moves = inspect_paths([path]).moves
+    assert [(m.program, m.to_m) for m in moves] == [(1, 0.07), (2, 0.05)]
