@@ -31,8 +31,8 @@ def add_service_parsers(subparsers: Any) -> None:
         description="Runs the daemon (production drivers, axis, loop) against the "
                     "in-process simulated rig: moves of 100, 300 and 500 mm at 100 mm/min, "
                     "in accelerated virtual time unless --realtime.")
-    demo.add_argument("--period", type=positive_float, default=0.1, metavar="S",
-                      help="loop period (default 0.1 s, the paper's; the encoder link "
+    demo.add_argument("--period", type=positive_float, default=0.01, metavar="S",
+                      help="loop period (default 10 ms; the paper sampled at 0.1 s; the link "
                            "needs >= 5.2 ms at 38400 baud)")
     demo.add_argument("--controller", choices=("asmc", "pid"), default="asmc")
     demo.add_argument("--preset", metavar="NAME",

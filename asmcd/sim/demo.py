@@ -138,7 +138,7 @@ class _Truth:
             self.move_index.append(axis.move_index)
 
 
-def run_demo(*, period_s: float = 0.1, controller: str = "asmc", preset: str | None = None,
+def run_demo(*, period_s: float = 0.01, controller: str = "asmc", preset: str | None = None,
              realtime: bool = False, params: RigParams | None = None, seed: int = 1,
              moves: tuple[Move, ...] | None = None,
              overrides: Mapping[str, Any] | None = None,
