@@ -98,6 +98,8 @@ class DaemonConfig:
 
     def summary(self) -> dict[str, Any]:
         """What the start-up log line shows: the settings a rig engineer checks first."""
+        from asmcd.control import resolve_preset
+
         return {
             "source": self.source,
             "period_s": self.loop.period_s,
@@ -107,7 +109,8 @@ class DaemonConfig:
             "valve_channel": self.valve.options.get("channel"),
             "valve_node_id": self.valve.options.get("node_id"),
             "controller": self.controller.kind,
-            "preset": self.controller.preset,
+            "preset": resolve_preset(self.controller.kind, self.loop.period_s,
+                                     self.controller.preset).name,
             "limits_m": [self.axis.min_position_m, self.axis.max_position_m],
         }
 
