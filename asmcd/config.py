@@ -31,6 +31,8 @@ class LoopSettings:
     overrun_fault_streak: int
     status_interval_s: float
     realtime: RealtimeSettings
+    encoder_lead_s: float | None = None
+    """Request the encoder this long before each deadline (0: off; None: automatic)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,7 +131,12 @@ def _loop(table: Table) -> LoopSettings:
         overrun_fault_streak=table.integer("overrun_fault_streak", 10, min=1),
         status_interval_s=table.positive("status_interval_s", 5.0),
         realtime=realtime,
+        encoder_lead_s=(table.number("encoder_lead_s", min=0.0)
+                        if "encoder_lead_s" in table else None),
     )
+    if settings.encoder_lead_s is not None and settings.encoder_lead_s >= settings.period_s:
+        raise ConfigError("loop.encoder_lead_s", f"must be shorter than loop.period_s "
+                                                 f"({settings.period_s:g} s)")
     table.finish()
     return settings
 

@@ -154,6 +154,32 @@ def open_drivers(config: DaemonConfig) -> tuple[Encoder, Valve]:
     return encoder, valve
 
 
+PREFETCH_MIN_PERIODS = 4.0
+"""Request on cue only when the loop period is at least this many encoder link times."""
+PREFETCH_MARGIN_S = 0.02
+"""Lead beyond one link time: covers a USB serial adapter's 16 ms latency timer."""
+
+
+def encoder_lead_s(config: DaemonConfig, encoder: Encoder) -> float:
+    """How long before each deadline to request the encoder (0: keep pipelining).
+
+    A pipelined request is answered in one link time but read one period later: at
+    100 ms the controller would act on a 100 ms old position. Requested a short lead
+    before the deadline instead, the value is ``lead`` old. Automatic when the period
+    is at least :data:`PREFETCH_MIN_PERIODS` link times: ``min(period / 2, link time +
+    PREFETCH_MARGIN_S)``; ``loop.encoder_lead_s`` sets it (0 = off).
+    """
+    if type(encoder).prefetch is Encoder.prefetch:
+        return 0.0
+    period_s = config.loop.period_s
+    if config.loop.encoder_lead_s is not None:
+        return config.loop.encoder_lead_s
+    link_s = encoder.min_period_s()
+    if period_s < PREFETCH_MIN_PERIODS * link_s:
+        return 0.0
+    return min(0.5 * period_s, link_s + PREFETCH_MARGIN_S)
+
+
 def build_controller(config: DaemonConfig) -> Controller:
     return make_controller(config.controller.kind, config.loop.period_s,
                            config.controller.preset, config.controller.overrides)
@@ -177,8 +203,12 @@ class Daemon:
         self.estimator = build_estimator(config)
         self.axis = Axis(self.controller, self.estimator, config.axis)
         self.cycle = ControlCycle(encoder, valve, self.axis, recorder)
-        self.loop = FixedPeriodLoop(clock, config.loop.period_s, self.cycle,
-                                    overrun_fault_streak=config.loop.overrun_fault_streak)
+        self.encoder_lead_s = encoder_lead_s(config, encoder)
+        self.loop = FixedPeriodLoop(
+            clock, config.loop.period_s, self.cycle,
+            overrun_fault_streak=config.loop.overrun_fault_streak,
+            prefetch=encoder.prefetch if self.encoder_lead_s else None,
+            prefetch_lead_s=self.encoder_lead_s or 0.0)
         self.realtime_results: list[realtime.StepResult] = []
         self._stopped = False
         self._state_file = config.controller.state_file
@@ -270,6 +300,7 @@ class Daemon:
                       "spool_actual": valve.spool_actual if valve else math.nan,
                       **self.valve.stats()},
             "driver_errors": self.cycle.driver_errors,
+            "encoder_lead_s": self.encoder_lead_s,
             "realtime": [r.detail for r in self.realtime_results],
         }
 

@@ -11,6 +11,10 @@ body (the daemon faults the axis on it).
 Timing statistics (wake-up lateness, execution time of the cycle body, measured
 period) are written into preallocated ring buffers on the hot path and summarised
 (p50/p99/max) only when asked.
+
+``prefetch`` (optional) is called ``prefetch_lead_s`` before every deadline: the
+daemon uses it to ask a slow polled encoder for its value just in time, so a 100 ms
+loop acts on a sample some milliseconds old rather than a whole period old.
 """
 
 from __future__ import annotations
@@ -91,6 +95,8 @@ class FixedPeriodLoop:
         overrun_fault_streak: int = 10,
         stats_window: int = 10_000,
         stopwatch: Callable[[], float] = time.perf_counter,
+        prefetch: Callable[[float], object] | None = None,
+        prefetch_lead_s: float = 0.0,
     ) -> None:
         if not (period_s > 0.0 and np.isfinite(period_s)):
             raise ConfigError("loop.period_s", f"must be > 0 s: {period_s!r}")
@@ -98,6 +104,9 @@ class FixedPeriodLoop:
             raise ConfigError("loop.overrun_fault_streak", "must be >= 1")
         if stats_window < 2:
             raise ConfigError("loop.stats_window", "must be >= 2")
+        if prefetch is not None and not 0.0 < prefetch_lead_s < period_s:
+            raise ConfigError("loop.encoder_lead_s",
+                              f"must be inside the period (0, {period_s:g}) s: {prefetch_lead_s!r}")
         self.clock = clock
         self.period_s = float(period_s)
         self.body = body
@@ -109,6 +118,8 @@ class FixedPeriodLoop:
         self.overruns = 0
         self.skipped_ticks = 0
         self.max_overrun_streak = 0
+        self.prefetch = prefetch
+        self.prefetch_lead_s = prefetch_lead_s
         self._window = stats_window
         self._lateness_s = np.zeros(stats_window)
         self._exec_s = np.zeros(stats_window)
@@ -139,8 +150,13 @@ class FixedPeriodLoop:
         previous_wake_s = float("nan")
         streak = 0
         missed = 0
+        prefetch = self.prefetch
+        lead_s = self.prefetch_lead_s
         while not self._stop_requested:
             deadline_s = self._start_s + index * period_s
+            if prefetch is not None:
+                clock.sleep_until(deadline_s - lead_s)
+                prefetch(clock.now_s())
             clock.sleep_until(deadline_s)
             wake_s = clock.now_s()
             tick.index = index

@@ -122,6 +122,17 @@ class Encoder(_Device):
     def read(self, now_s: float) -> EncoderSample:
         """Service the link without blocking and return the latest sample."""
 
+    def prefetch(self, now_s: float) -> bool:
+        """Switch to requesting on cue and start a reading now (if the link is idle).
+
+        For a polled link much faster than the loop period, the loop calls this a
+        short lead before each deadline, so the sample used at the deadline is that
+        lead old instead of a whole period. From the first call on, :meth:`read` no
+        longer starts requests itself. Returns False if the driver cannot do this
+        (the default): it then keeps pipelining.
+        """
+        return False
+
     @abstractmethod
     def min_period_s(self) -> float:
         """The shortest loop period the link can feed with a fresh value each cycle."""

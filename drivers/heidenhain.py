@@ -164,6 +164,7 @@ class HeidenhainNdEncoder(Encoder):
         self._rx = bytearray()
         self._skipping = False
         self._outstanding = False
+        self._on_cue = False
         self._t_req_s = -math.inf
         self._resync = False
         self._has_value = False
@@ -324,7 +325,7 @@ class HeidenhainNdEncoder(Encoder):
             self._start_resync()
             if not self._has_value:
                 self._publish()
-        if not self._outstanding and not self._resync:
+        if not self._outstanding and not self._resync and not self._on_cue:
             self._send_request(now_s)
         if self._has_value:
             stale = now_s - self._stamp_s > self._stale_limit_s
@@ -332,6 +333,20 @@ class HeidenhainNdEncoder(Encoder):
                 self._stale = stale
                 self._publish()
         return self._sample
+
+    def prefetch(self, now_s: float) -> bool:
+        """Request on cue from now on; send an STX now unless one is outstanding.
+
+        The loop calls this ``lead`` seconds before each deadline; the reply (one
+        exchange time later) is then read at the deadline, latched ``lead`` earlier.
+        A request still outstanding is left to :meth:`read`'s timeout handling.
+        """
+        if self._closed:
+            raise DriverError(f"encoder on {self._url} is closed")
+        self._on_cue = True
+        if not self._outstanding and not self._resync:
+            self._send_request(now_s)
+        return True
 
     # -- internals ------------------------------------------------------------------------
 

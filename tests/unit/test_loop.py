@@ -132,3 +132,20 @@ def test_invalid_settings_name_the_key(kwargs: dict[str, float], key: str) -> No
     with pytest.raises(ConfigError) as info:
         FixedPeriodLoop(VirtualClock(), period, lambda tick: False, **kwargs)  # type: ignore[arg-type]
     assert info.value.key == key
+
+
+def test_prefetch_runs_its_lead_before_every_deadline() -> None:
+    clock = VirtualClock()
+    calls: list[float] = []
+    body = RecordingBody(clock, cycles=4)
+    loop = FixedPeriodLoop(clock, 0.1, body, prefetch=calls.append, prefetch_lead_s=0.025)
+    loop.run(start_s=1.0)
+    assert calls == pytest.approx([0.975, 1.075, 1.175, 1.275])
+    assert [t[1] for t in body.ticks] == pytest.approx([1.0, 1.1, 1.2, 1.3])
+
+
+def test_prefetch_lead_must_lie_inside_the_period() -> None:
+    with pytest.raises(ConfigError) as info:
+        FixedPeriodLoop(VirtualClock(), 0.01, lambda tick: False, prefetch=lambda t: None,
+                        prefetch_lead_s=0.02)
+    assert info.value.key == "loop.encoder_lead_s"
