@@ -266,6 +266,10 @@ class Daemon:
         signal.signal(signal.SIGTERM, handler)
         signal.signal(signal.SIGINT, handler)
 
+    @property
+    def closed(self) -> bool:
+        return self._stopped
+
     def shutdown(self) -> None:
         """Controlled stop: valve safe, DISABLED, NMT stop; estimates saved; drivers closed."""
         if self._stopped:

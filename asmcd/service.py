@@ -220,6 +220,9 @@ class Service:
         self.notifier.stopping("controlled stop")
         log.info("stopping")
         self.daemon.request_stop()
+        if not self.daemon.closed:
+            log.info("drivers", encoder=self.daemon.encoder.stats(),
+                     valve=self.daemon.valve.stats(), driver_errors=self.daemon.cycle.driver_errors)
         self.daemon.shutdown()
         self._stop.set()
         if self._housekeeper.is_alive():

@@ -41,6 +41,8 @@ def add_service_parsers(subparsers: Any) -> None:
     demo.add_argument("--output", type=Path, metavar="DIR",
                       help="folder for the run's log and telemetry "
                            "(default ./asmcd-demo-RUN)")
+    demo.add_argument("--capture", type=Path, metavar="FILE",
+                      help="also record the CAN bus (.blf, .asc or .log by suffix)")
     demo.add_argument("--json", action="store_true", help="print one JSON object")
     demo.set_defaults(handler=_demo)
 
@@ -103,7 +105,7 @@ def _demo(args: argparse.Namespace) -> int:
     try:
         result = run_demo(period_s=args.period, controller=args.controller,
                           preset=args.preset, realtime=args.realtime, output=output,
-                          run_id=run_id)
+                          run_id=run_id, capture=args.capture)
     finally:
         logs.reset()
     summary = result.summary()

@@ -56,7 +56,8 @@ def paper_program(start_m: float = START_M, dwell_s: float = DWELL_S) -> tuple[M
 
 def demo_config(rig: LockStepRig, *, period_s: float, controller: str,
                 preset: str | None, overrides: Mapping[str, Any] | None = None,
-                telemetry: Mapping[str, Any] | None = None) -> DaemonConfig:
+                telemetry: Mapping[str, Any] | None = None,
+                capture: Mapping[str, Any] | None = None) -> DaemonConfig:
     """The embedded default configuration, pointed at the in-process rig."""
     controller_table: dict[str, Any] = {"kind": controller, **(overrides or {})}
     if preset is not None:
@@ -70,6 +71,7 @@ def demo_config(rig: LockStepRig, *, period_s: float, controller: str,
         "axis": {"min_position_m": 0.01, "max_position_m": 0.59, "max_speed_m_per_s": 0.1,
                  "following_error_m": 0.01, "min_following_error_m": 0.002},
         "telemetry": dict(telemetry or {}),
+        "capture": dict(capture or {}),
     }, source="<demo>")
 
 
@@ -142,7 +144,8 @@ def run_demo(*, period_s: float = 0.01, controller: str = "asmc", preset: str | 
              realtime: bool = False, params: RigParams | None = None, seed: int = 1,
              moves: tuple[Move, ...] | None = None,
              overrides: Mapping[str, Any] | None = None,
-             output: Path | None = None, run_id: str | None = None) -> DemoResult:
+             output: Path | None = None, run_id: str | None = None,
+             capture: Path | None = None) -> DemoResult:
     """Run the program through the daemon stack; see the module docstring.
 
     With ``output`` the service shell writes its JSON log (``asmcd.log``) and its
@@ -157,7 +160,8 @@ def run_demo(*, period_s: float = 0.01, controller: str = "asmc", preset: str | 
     try:
         telemetry = {"directory": str(output / "telemetry")} if output is not None else None
         config = demo_config(rig, period_s=period_s, controller=controller, preset=preset,
-                             overrides=overrides, telemetry=telemetry)
+                             overrides=overrides, telemetry=telemetry,
+                             capture={"can_file": str(capture)} if capture else None)
         encoder, valve = open_drivers(config)
         service = Service(config, clock, encoder, valve, run_id=run)
         daemon = service.daemon
@@ -165,10 +169,17 @@ def run_demo(*, period_s: float = 0.01, controller: str = "asmc", preset: str | 
         if realtime:
             pace_with_wall_clock(clock)
         enable_at = 5
+        # Virtual time outruns the telemetry writer's real-time flushes; in lock-step the
+        # loop may do I/O, so it drains the ring itself before the ring can overflow.
+        ring_rows = service.telemetry.ring.capacity if service.telemetry else 0
+        flush_every = max(1, ring_rows // 2)
+        telemetry_sink = service.telemetry
 
         def script(tick: Tick) -> None:
             axis = daemon.axis
             truth.record()
+            if telemetry_sink is not None and tick.index % flush_every == flush_every - 1:
+                telemetry_sink.flush()
             if tick.index == enable_at:
                 axis.request(Enable())
             elif tick.index == enable_at + 2:
