@@ -48,7 +48,8 @@ _SERVICE_EVENTS = frozenset({
     "starting", "ready", "state", "program_start", "move_done", "program_done", "fault",
     "timing", "overruns", "command", "stopping", "stopped", "telemetry_closed",
     "telemetry_file_opened", "telemetry_rotated", "telemetry_reopened", "estimates_restored",
-    "adaptation_reset", "realtime_step", "can_capture_started", "can_capture_stopped"})
+    "adaptation_reset", "realtime_step", "can_capture_started", "can_capture_stopped",
+    "drivers"})
 _AGREE_REL = 1e-9
 _AGREE_ABS_M = 1e-12
 
@@ -125,6 +126,8 @@ class RunSummary:
     warnings: list[dict[str, Any]]
     journal: list[dict[str, Any]]
     notes: list[str] = field(default_factory=list)
+    drivers: dict[str, Any] = field(default_factory=dict)
+    """The drivers' own counters, logged by the daemon at its stop ("drivers" event)."""
     other_runs: list[str] = field(default_factory=list)
 
     def as_json(self) -> dict[str, Any]:
@@ -191,7 +194,17 @@ def summarize(inputs: RunInputs, *, data: TelemetryData | None = None, node_id: 
         can=can, telemetry=_telemetry_info(data), warnings=_warnings(records),
         journal=[{"unix_s": ln.unix_s, "unit": ln.unit, "message": ln.message}
                  for ln in inputs.journal],
-        notes=notes, other_runs=[info.run for info in inputs.other_runs])
+        notes=notes, other_runs=[info.run for info in inputs.other_runs],
+        drivers=_drivers(events))
+
+
+def _drivers(events: dict[str, list[Record]]) -> dict[str, Any]:
+    found = events.get("drivers")
+    if not found:
+        return {}
+    last = found[-1]
+    return {key: last.get(key) for key in ("encoder", "valve", "driver_errors")
+            if last.get(key) is not None}
 
 
 # --- log helpers ----------------------------------------------------------------------------
@@ -829,6 +842,19 @@ def render_text(summary: RunSummary) -> str:
             f"{valve['safe_output_cycles']}, saturated {valve['saturated_cycles']}"
             + (f"; command {valve['command_min'] * 100:+.2f} .. {valve['command_max'] * 100:+.2f} %"
                if "command_min" in valve else ""))
+    enc_driver = s.drivers.get("encoder")
+    if isinstance(enc_driver, dict):
+        add(f"encoder driver (log, at stop): frames good {enc_driver.get('frames_good')}, bad "
+            f"{enc_driver.get('frames_bad')}, fault {enc_driver.get('frames_fault')}, timeouts "
+            f"{enc_driver.get('timeouts')}, I/O errors {enc_driver.get('io_errors')}; last error: "
+            f"{enc_driver.get('last_error') or 'none'}")
+    valve_driver = s.drivers.get("valve")
+    if isinstance(valve_driver, dict):
+        add(f"valve driver (log, at stop): frames tx {valve_driver.get('frames_tx')}, rx "
+            f"{valve_driver.get('frames_rx')}, unknown {valve_driver.get('unknown_frames')}, "
+            f"malformed {valve_driver.get('malformed_frames')}, EMCY "
+            f"{valve_driver.get('emcy_count')}, bus errors {valve_driver.get('bus_errors')}; "
+            f"last fault: {valve_driver.get('last_fault') or 'none'}")
     for capture in s.can:
         out.extend(render_capture(capture))
     if s.warnings:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from asmcd import logs
 from asmcd.cli import main
+from asmcd.inspect import inspect_paths
 from asmcd.sim.demo import paper_program, run_demo
 from asmcd.telemetry import read_telemetry_files, telemetry_files
 from asmcd.trajectory import Move
@@ -39,6 +40,10 @@ def test_demo_run_reports_each_move_and_leaves_log_and_telemetry(tmp_path: Path)
     data = read_telemetry_files(telemetry_files(tmp_path / "telemetry"))
     assert data.notes == []
     assert data.rows.shape[0] == result.cycles
+    drivers = inspect_paths([tmp_path]).drivers
+    assert drivers["encoder"]["frames_bad"] == 0
+    assert drivers["encoder"]["frames_good"] >= result.cycles - 2
+    assert drivers["valve"]["frames_tx"] >= 2 * result.cycles  # setpoint PDO + SYNC each cycle
 
 
 def test_demo_command_prints_the_accuracy_table(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
