@@ -37,6 +37,10 @@ def add_sim_parser(subparsers: Any) -> None:
                      help="write the per-cycle arrays to this .npz file")
     sim.add_argument("--delay", action="store_true", default=None,
                      help="one period of computation delay between measurement and command")
+    sim.add_argument("--io", choices=("direct", "drivers"), default="direct",
+                     help="direct: plant and controller joined directly (default); drivers: "
+                          "the daemon stack through the device emulators (programs of moves, "
+                          "periods the encoder link can feed)")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
     sim.add_argument("--compare", action="store_true",
                      help="ASMC vs PID on every built-in scenario (or on --scenario), "
@@ -80,6 +84,25 @@ def _run_one(args: argparse.Namespace, rig_overrides: dict[str, dict[str, Any]] 
         scenario = with_controller(scenario, args.controller)
     scenario = scenario.with_changes(preset=args.preset, period_s=args.period,
                                      computation_delay=args.delay, rig_overrides=rig_overrides)
+    if args.io == "drivers":
+        from asmcd.sim.demo import run_scenario_through_drivers
+
+        if args.telemetry is not None:
+            raise ConfigError("--telemetry", "the drivers path writes telemetry like the "
+                                             "daemon: use asmcd demo --output")
+        from asmcd import logs
+
+        # the daemon's log lines go to stderr (warnings and up), stdout stays the report
+        logs.configure(level="warning", fmt="console", stream=sys.stderr)
+        try:
+            summary = run_scenario_through_drivers(scenario)
+        finally:
+            logs.reset()
+        if args.json:
+            print(json.dumps(summary))
+        else:
+            _print_run(summary, sys.stdout)
+        return 0
     result = run_scenario(scenario, telemetry=args.telemetry is not None)
     if args.telemetry is not None:
         write_telemetry(result, args.telemetry)

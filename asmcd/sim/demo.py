@@ -29,11 +29,13 @@ from asmcd.clock import VirtualClock, pace_with_wall_clock
 from asmcd.config import DaemonConfig, config_from_mapping
 from asmcd.control import resolve_preset
 from asmcd.daemon import Daemon, open_drivers
+from asmcd.errors import ConfigError, SimulationError
 from asmcd.loop import Tick
 from asmcd.service import Service
 from asmcd.sim.params import RigParams, load_rig_params
 from asmcd.sim.plant import make_plant
 from asmcd.sim.rig import LockStepRig
+from asmcd.sim.scenario import Scenario, rig_params
 from asmcd.telemetry import make_run_id
 from asmcd.trajectory import Move
 
@@ -106,6 +108,7 @@ class DemoResult:
     params_final: dict[str, float] = field(default_factory=dict)
     run_id: str = ""
     output: Path | None = None
+    overall: dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -114,6 +117,7 @@ class DemoResult:
             "wall_time_s": self.wall_time_s,
             "real_time_factor": self.sim_time_s / self.wall_time_s if self.wall_time_s else None,
             "final_state": self.final_state, "fault": self.fault,
+            **self.overall,
             "moves": [{**vars(m), "paper_move": m.is_paper_move} for m in self.moves],
             "timing": self.timing, "params_final": self.params_final,
             "run": self.run_id, "output": str(self.output) if self.output else None,
@@ -130,6 +134,8 @@ class _Truth:
         self.x_true_m = array("d")
         self.x_est_m = array("d")
         self.move_index = array("l")
+        self.u = array("d")
+        self.saturated = array("b")
 
     def record(self) -> None:
         axis = self.axis
@@ -138,6 +144,8 @@ class _Truth:
             self.x_true_m.append(self.plant.position_m)
             self.x_est_m.append(axis.position_m)
             self.move_index.append(axis.move_index)
+            self.u.append(axis.output_u)
+            self.saturated.append(axis.controller.saturated)
 
 
 def run_demo(*, period_s: float = 0.01, controller: str = "asmc", preset: str | None = None,
@@ -145,7 +153,7 @@ def run_demo(*, period_s: float = 0.01, controller: str = "asmc", preset: str | 
              moves: tuple[Move, ...] | None = None,
              overrides: Mapping[str, Any] | None = None,
              output: Path | None = None, run_id: str | None = None,
-             capture: Path | None = None) -> DemoResult:
+             capture: Path | None = None, start_m: float = START_M) -> DemoResult:
     """Run the program through the daemon stack; see the module docstring.
 
     With ``output`` the service shell writes its JSON log (``asmcd.log``) and its
@@ -155,7 +163,7 @@ def run_demo(*, period_s: float = 0.01, controller: str = "asmc", preset: str | 
     run = run_id or make_run_id()
     clock = VirtualClock()
     plant = make_plant("hydraulic", params or load_rig_params(), seed=seed)
-    plant.reset(START_M)
+    plant.reset(start_m)
     rig = LockStepRig(plant, clock)
     try:
         telemetry = {"directory": str(output / "telemetry")} if output is not None else None
@@ -202,21 +210,36 @@ def run_demo(*, period_s: float = 0.01, controller: str = "asmc", preset: str | 
             sim_time_s=daemon.loop.cycles * period_s, wall_time_s=wall_s,
             final_state=daemon.axis.state.value,
             fault=daemon.axis.fault.as_dict() if daemon.axis.fault else None,
-            moves=_move_reports(truth, program),
+            moves=_move_reports(truth, program, start_m),
+            overall=_overall(truth),
             timing=daemon.loop.summary().as_dict(),
             params_final=daemon.controller.params(), run_id=run, output=output)
     finally:
         rig.close()
 
 
-def _move_reports(recorder: _Truth, program: tuple[Move, ...]) -> list[MoveReport]:
+def _overall(truth: _Truth) -> dict[str, float]:
+    """Errors over every cycle of the program (true position - reference), command range."""
+    if not truth.x_d_m:
+        return {}
+    error = np.frombuffer(truth.x_true_m) - np.frombuffer(truth.x_d_m)
+    u = np.frombuffer(truth.u)
+    return {"max_abs_error_m": float(np.abs(error).max()),
+            "rms_error_m": float(np.sqrt(np.mean(error * error))),
+            "final_abs_error_m": float(abs(error[-1])),
+            "max_abs_command": float(np.abs(u).max()),
+            "saturated_fraction": float(np.frombuffer(truth.saturated, dtype=np.int8).mean())}
+
+
+def _move_reports(recorder: _Truth, program: tuple[Move, ...],
+                  start_m: float) -> list[MoveReport]:
     index = np.frombuffer(recorder.move_index, dtype=np.int_) if recorder.move_index else \
         np.zeros(0, dtype=np.int_)
     x_d = np.frombuffer(recorder.x_d_m) if recorder.x_d_m else np.zeros(0)
     x_true = np.frombuffer(recorder.x_true_m) if recorder.x_true_m else np.zeros(0)
     x_est = np.frombuffer(recorder.x_est_m) if recorder.x_est_m else np.zeros(0)
     reports: list[MoveReport] = []
-    from_m = START_M
+    from_m = start_m
     for i, move in enumerate(program):
         mask = index == i
         if not mask.any():
@@ -232,3 +255,43 @@ def _move_reports(recorder: _Truth, program: tuple[Move, ...]) -> list[MoveRepor
             max_abs_measured_error_m=float(np.abs(measured).max())))
         from_m = move.to_m
     return reports
+
+
+def run_scenario_through_drivers(scenario: Scenario) -> dict[str, Any]:
+    """``asmcd sim --io drivers``: a scenario's program run by the daemon stack.
+
+    The same controller, plant and moves as the direct runner, but every position
+    comes from the ND readout emulator over the serial protocol and every command goes
+    to the CiA 408 valve emulator over CAN, through the production drivers, the axis
+    and the loop. Needs a program of moves (a sine is not an axis command), the
+    hydraulic plant (the valve emulator drives a spool) and a period the encoder link
+    can feed. The summary has the keys of the direct runner's, with ``io: "drivers"``.
+    """
+    if scenario.reference is not None:
+        raise ConfigError("--io", "the drivers path runs programs of moves; "
+                                  f"{scenario.name} has a sine reference (run it --io direct)")
+    if scenario.plant.model != "hydraulic":
+        raise ConfigError("--io", "the drivers path needs the hydraulic plant (a spool valve)")
+    if scenario.plant.computation_delay:
+        raise ConfigError("--delay", "the drivers path has its real delays; --delay is for "
+                                     "--io direct")
+    ctrl = scenario.controller
+    result = run_demo(period_s=ctrl.period_s, controller=ctrl.kind, preset=ctrl.preset,
+                      params=rig_params(scenario.plant.overrides), seed=scenario.seed,
+                      moves=scenario.moves, overrides=dict(ctrl.overrides),
+                      start_m=scenario.start_position_m)
+    if result.fault is not None:
+        raise SimulationError(f"{scenario.name}: the axis faulted: {result.fault['reason']}")
+    summary = result.summary()
+    return {
+        "scenario": scenario.name, "controller": ctrl.kind, "preset": result.preset,
+        "plant": scenario.plant.model, "period_s": ctrl.period_s, "computation_delay": False,
+        "io": "drivers", "cycles": result.cycles, "sim_time_s": result.sim_time_s,
+        "wall_time_s": result.wall_time_s, "real_time_factor": summary["real_time_factor"],
+        **result.overall, "params_final": result.params_final,
+        "moves": [{"index": m.index, "to_m": m.to_m, "max_abs_error_m": m.max_abs_error_m,
+                   "rms_error_m": m.rms_error_m, "final_abs_error_m": m.final_abs_error_m,
+                   "max_abs_command": result.overall.get("max_abs_command", math.nan),
+                   "saturated_fraction": result.overall.get("saturated_fraction", math.nan)}
+                  for m in result.moves],
+    }
