@@ -60,6 +60,9 @@ def add_service_parsers(subparsers: Any) -> None:
     rig.add_argument("--step", type=positive_float, default=0.001, metavar="S",
                      help="plant integration period in real time (default 1 ms)")
     rig.add_argument("--status-interval", type=positive_float, default=5.0, metavar="S")
+    rig.add_argument("--control-socket", type=Path, metavar="PATH",
+                     help="JSON-lines socket to read the rig's state and inject encoder "
+                          "faults (tests); created once the rig serves")
     rig.add_argument("--capture", type=Path, metavar="FILE",
                      help="record the CAN bus to FILE (.blf, .asc or candump .log, by suffix)")
     rig.set_defaults(handler=_rig)
@@ -137,7 +140,7 @@ def _rig(args: argparse.Namespace) -> int:
     from asmcd.capture import CanCapture
     from asmcd.sim.params import load_rig_params
     from asmcd.sim.plant import make_plant
-    from asmcd.sim.rig import RealtimeRig
+    from asmcd.sim.rig import RealtimeRig, RigControlServer
 
     interface, sep, channel = args.can.partition(":")
     if not sep or not interface or not channel:
@@ -148,6 +151,10 @@ def _rig(args: argparse.Namespace) -> int:
     log = structlog.get_logger("asmcd.rig")
     params = load_rig_params(path=args.plant) if args.plant else load_rig_params()
     plant = make_plant("hydraulic", params, seed=1)
+    # one step before the devices come up: a compiled plant is compiled (or loaded
+    # from its cache) now, not while the daemon is already waiting for the valve
+    plant.reset(args.start_position)
+    plant.advance(0.0, args.step)
     plant.reset(args.start_position)
     rig = RealtimeRig(plant, can_interface=interface, can_channel=channel,
                       node_id=args.node_id, encoder_pty=str(args.encoder_pty),
@@ -173,10 +180,16 @@ def _rig(args: argparse.Namespace) -> int:
     reporter.start()
     if capture is not None:
         capture.start()
+    control = (RigControlServer(args.control_socket, rig)
+               if args.control_socket is not None else None)
     try:
+        if control is not None:
+            control.start()
         rig.run()
     finally:
         done.set()
+        if control is not None:
+            control.close()
         log.info("rig_stopped", **rig.status())
         if capture is not None:
             capture.stop()

@@ -20,24 +20,34 @@ the plant's valve input. Two ways to run the same pieces:
   interface (SocketCAN ``vcan0``), the encoder on a pty linked at a path, the plant
   integrated on the monotonic clock at a fixed step by the project's own
   :class:`~asmcd.loop.FixedPeriodLoop`; the emulators serve in their own threads.
+  :class:`RigControlServer` lets a test observe it and inject faults from outside the
+  process (``asmcd rig --control-socket PATH``).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
+import json
 import math
+import os
+import socket
 import threading
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Iterator, Mapping
+from pathlib import Path
 from typing import Any
 
 import can
 
 from asmcd.clock import MonotonicClock, VirtualClock
+from asmcd.errors import SimulationError
 from asmcd.loop import FixedPeriodLoop, Tick
 from asmcd.sim.plant import Plant
+from drivers.base import ValveState
 from drivers.emulators.cia408_valve import Cia408ValveEmulator
-from drivers.emulators.nd_readout import NdReadoutEmulator
+from drivers.emulators.nd_readout import NdFaults, NdReadoutEmulator
 
 _names = itertools.count()
 
@@ -115,6 +125,12 @@ class RealtimeRig:
                                          spool_actual_source=self._spool_position)
         self.clock = MonotonicClock()
         self.loop = FixedPeriodLoop(self.clock, step_s, self._step, overrun_fault_streak=1000)
+        self._valve_state: ValveState | None = None
+        self._rpdo_count = 0
+        self.last_rpdo_s = math.nan
+        """Rig time of the first step that saw a new setpoint PDO (step resolution)."""
+        self.valve_transitions: deque[tuple[float, str]] = deque(maxlen=1000)
+        """(rig time, new CiA 408 state) of each valve state change, seen at step resolution."""
 
     def _measured_position_m(self) -> float:
         with self._lock:
@@ -125,9 +141,18 @@ class RealtimeRig:
             return self.plant.spool_position
 
     def _step(self, tick: Tick) -> bool:
-        setpoint = self.valve.spool_setpoint
+        valve = self.valve
+        setpoint = valve.spool_setpoint
         with self._lock:
             self.plant.advance(setpoint, self.step_s)
+        state = valve.state
+        if state is not self._valve_state:
+            self._valve_state = state
+            self.valve_transitions.append((tick.wake_s, state.value))
+        count = valve.stats.rpdo_count
+        if count != self._rpdo_count:
+            self._rpdo_count = count
+            self.last_rpdo_s = tick.wake_s
         return True
 
     def run(self) -> None:
@@ -144,13 +169,149 @@ class RealtimeRig:
         self.loop.stop()
 
     def status(self) -> dict[str, Any]:
+        """A snapshot of the plant and both emulators (the control socket's ``status``)."""
         with self._lock:
             position_m = self.plant.position_m
-        return {"position_m": position_m, "valve_state": self.valve.state.value,
-                "spool_setpoint": self.valve.spool_setpoint, "steps": self.loop.cycles,
-                "overruns": self.loop.overruns}
+            velocity_m_per_s = self.plant.velocity_m_per_s
+        valve = self.valve
+        stats = valve.stats
+        return {"now_s": self.clock.now_s(), "position_m": position_m,
+                "velocity_m_per_s": velocity_m_per_s, "valve_state": valve.state.value,
+                "valve_nmt_state": valve.nmt_state, "control_word": valve.control_word,
+                "spool_setpoint": valve.spool_setpoint,
+                "valve_conditions": sorted(valve.conditions),
+                "rpdo_count": stats.rpdo_count, "sync_count": stats.sync_count,
+                "valve_frames_rx": stats.frames_rx, "valve_unknown_frames": stats.unknown_frames,
+                "valve_malformed_frames": stats.malformed_frames,
+                "emcy_codes": [emcy.code for emcy in list(stats.emcy_log)],
+                "last_rpdo_s": self.last_rpdo_s,
+                "valve_transitions": list(self.valve_transitions),
+                "encoder_requests": self.encoder.requests, "encoder_replies": self.encoder.replies,
+                "encoder_faults": dataclasses.asdict(self.encoder.faults),
+                "steps": self.loop.cycles, "overruns": self.loop.overruns}
+
+    def set_encoder_faults(self, changes: Mapping[str, Any]) -> dict[str, Any]:
+        """Switch the readout's fault injection (:class:`NdFaults` fields); ``clear`` resets.
+
+        Raises SimulationError naming an unknown field or a value of the wrong type.
+        """
+        faults = self.encoder.faults
+        names = {f.name: f for f in dataclasses.fields(NdFaults)}
+        updates: dict[str, Any] = {}
+        for name, value in changes.items():
+            if name == "clear":
+                continue
+            if name not in names:
+                raise SimulationError(f"unknown encoder fault {name!r}; known: {sorted(names)}")
+            if name == "truncate_to":
+                ok = value is None or (isinstance(value, int) and not isinstance(value, bool))
+            elif name == "jump_m":
+                ok = (isinstance(value, int | float) and not isinstance(value, bool)
+                      and math.isfinite(value))
+            else:
+                ok = isinstance(value, bool)
+            if not ok:
+                raise SimulationError(f"encoder fault {name}: bad value {value!r}")
+            updates[name] = value
+        if changes.get("clear"):
+            faults.clear()
+        for name, value in updates.items():
+            setattr(faults, name, value)
+        return dataclasses.asdict(faults)
 
     def close(self) -> None:
         self.valve.close()
         self.encoder.close()
         self._bus.shutdown()
+
+
+class RigControlServer:
+    """A Unix stream socket speaking JSON lines, to observe the rig and inject faults.
+
+    One request object per line, one answer per line::
+
+        -> {"cmd": "status"}
+        <- {"ok": true, "result": {...RealtimeRig.status()...}}
+        -> {"cmd": "encoder_faults", "garbage": true}       (fields of NdFaults; "clear": true)
+        <- {"ok": true, "result": {"garbage": true, ...}}
+
+    It is a test hook for a simulated rig (``asmcd rig --control-socket``), not a
+    production interface: the socket file is created with mode 0600.
+    """
+
+    def __init__(self, path: Path, rig: RealtimeRig) -> None:
+        self.path = path
+        self.rig = rig
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        self._sock.bind(str(path))
+        os.chmod(path, 0o600)
+        self._sock.listen(4)
+        self._sock.settimeout(0.2)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="rig-control", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        self._sock.close()
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+    def answer(self, line: bytes) -> dict[str, Any]:
+        """The answer to one request line (errors are answers too, never exceptions)."""
+        try:
+            request = json.loads(line)
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            return {"ok": False, "error": f"request is not JSON: {err}"}
+        if not isinstance(request, dict):
+            return {"ok": False, "error": "request must be a JSON object"}
+        cmd = request.pop("cmd", None)
+        try:
+            if cmd == "status":
+                return {"ok": True, "result": self.rig.status()}
+            if cmd == "encoder_faults":
+                return {"ok": True, "result": self.rig.set_encoder_faults(request)}
+        except SimulationError as err:
+            return {"ok": False, "error": str(err)}
+        return {"ok": False, "error": f"unknown command {cmd!r}; known: status, encoder_faults"}
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    return
+                continue
+            with conn:
+                self._connection(conn)
+
+    def _connection(self, conn: socket.socket) -> None:
+        conn.settimeout(5.0)
+        buffer = b""
+        try:
+            while not self._stop.is_set():
+                chunk = conn.recv(4096)
+                if not chunk:
+                    return
+                buffer += chunk
+                while b"\n" in buffer:
+                    line, buffer = buffer.split(b"\n", 1)
+                    conn.sendall(json.dumps(self.answer(line), default=_jsonable).encode()
+                                 + b"\n")
+                if len(buffer) > 65536:
+                    return
+        except OSError:
+            return
+
+
+def _jsonable(value: Any) -> Any:
+    return None if isinstance(value, float) and not math.isfinite(value) else str(value)
