@@ -107,7 +107,8 @@ def tracked_run(rig_holder: RigHolder, workspace: Workspace, can_channel: str
     notifier = can.Notifier(bus, [logger, seen])
     daemon = Daemon(folder, daemon_tables(folder, rig, can_channel))
     try:
-        daemon.wait_ready()
+        record_result("daemon_start", name="tracked",
+                      ready_s=daemon.wait_ready() - daemon.process.started_s)
         daemon.wait_state("disabled")
         enable = daemon.cli("enable")
         assert enable.returncode == 0, enable.stderr
@@ -153,10 +154,10 @@ def test_enable_move_50mm_and_hold_is_tracked(tracked_run: TrackedRun) -> None:
         assert status["state"] == "holding"
         assert status["fault"] is None
         assert status["x_d_m"] == pytest.approx(run.target_m, abs=1e-9)
-        assert abs(status["position_m"] - run.target_m) < 0.5e-3
+        assert abs(status["position_m"] - run.target_m) < 0.1e-3
     assert "holding" in run.cli_outputs[0] and "accepted" in run.cli_outputs[1]
     # the rod itself (the rig's plant, not what the daemon believes) is at the target
-    assert abs(run.rig_after_hold["position_m"] - run.target_m) < 0.5e-3
+    assert abs(run.rig_after_hold["position_m"] - run.target_m) < 0.1e-3
     # telemetry: the reference went from start to target, the error stayed small
     data = read_run_telemetry(run.daemon)
     codes = data.header["codes"]["state"]
@@ -171,8 +172,10 @@ def test_enable_move_50mm_and_hold_is_tracked(tracked_run: TrackedRun) -> None:
     # the bound is the daemon's own following-error limit at this speed (it would
     # have faulted above it); the measured figures go to the results file
     assert max_abs_e == pytest.approx(move["max_abs_error_m"], rel=1e-6, abs=1e-9)
-    assert max_abs_e < 2e-3
-    assert abs(move["final_error_m"]) < 0.5e-3
+    # bounds for PID at 50 ms on this plant, about twice what was measured in the VM
+    # (max 0.26 mm, final 0.08 mm, the rod 4 um from the target after the hold)
+    assert max_abs_e < 0.5e-3
+    assert abs(move["final_error_m"]) < 0.2e-3
     record_result("tracking", period_s=run.daemon.period_s, max_abs_error_m=max_abs_e,
                   rms_error_m=move["rms_error_m"], final_error_m=move["final_error_m"],
                   true_position_error_after_hold_m=run.rig_after_hold["position_m"]
@@ -316,50 +319,61 @@ def test_foreign_frames_and_encoder_garbage_never_move_the_axis(
     daemon.wait_state("disabled")
     daemon.command("enable")
     before = daemon.wait_state("holding")
-    rod_before_m = rig.status()["position_m"]
+    hold_m = before["x_d_m"]
     unknown_before = before["valve"]["unknown_frames"]
     with can.Bus(interface="socketcan", channel=can_channel) as bus:
         sent = _send_burst(bus, _foreign_frames(random.Random(7), FOREIGN_FRAMES))
     assert sent == FOREIGN_FRAMES
-    # the daemon saw them all, counted them as foreign, and went on holding
-    after = wait_for(lambda: (s := daemon.status())["valve"]["unknown_frames"]
-                     >= unknown_before + sent and s, 60.0, "the foreign frames counted",
-                     alive=daemon.process)
+    # the daemon received every one, counted it as foreign, and went on holding: the
+    # rod (the plant's, not what the daemon believes) stays at the hold reference
+    counted = wait_for(lambda: (s := daemon.status())["valve"]["unknown_frames"]
+                       >= unknown_before + sent and s, 60.0, "the foreign frames counted",
+                       alive=daemon.process)
+    foreign_counted = counted["valve"]["unknown_frames"] - unknown_before
     after = wait_cycles(daemon, 20)
     assert after["state"] == "holding" and after["fault"] is None
-    assert abs(rig.status()["position_m"] - rod_before_m) < 0.2e-3
-    # garbage on the encoder line: the daemon faults on it, the valve goes safe,
-    # nothing moves; the daemon stays up and says why
+    assert after["x_d_m"] == hold_m
+    assert abs(rig.status()["position_m"] - hold_m) < 0.1e-3
+    # garbage on the encoder line: the daemon faults on it, the valve goes safe, no
+    # garbage becomes a position; the daemon stays up and says why
     rig.request("encoder_faults", garbage=True)
     garbage_at_s = time.monotonic()
     faulted = daemon.wait_state("fault", timeout_s=60.0)
     detected_s = time.monotonic() - garbage_at_s
     assert faulted["fault"]["code"] == "encoder", faulted["fault"]
-    assert faulted["output_safe"] is True
+    assert faulted["output_safe"] is True and faulted["output_u"] == 0.0
     assert faulted["encoder"]["frames_bad"] > 0
+    assert abs(faulted["position_m"] - hold_m) < 0.1e-3
     wait_for(lambda: rig.status()["valve_state"] == "hold", 30.0, "the valve in HOLD")
     still = wait_cycles(daemon, 50)
     assert still["state"] == "fault" and daemon.process.alive()
+    assert still["position_m"] == faulted["position_m"]
     rig_now = rig.status()
-    assert rig_now["spool_setpoint"] == 0.0
-    assert abs(rig_now["position_m"] - rod_before_m) < 0.2e-3
+    assert rig_now["spool_setpoint"] == 0.0 and rig_now["encoder_faults"]["garbage"]
+    # with the spool centred the rod only creeps by the piston's internal leakage
+    # (~0.05 mm/s measured on this plant); any valve opening would move it faster
+    assert abs(rig_now["velocity_m_per_s"]) < 0.5e-3
+
     def fault_rows() -> tuple[TelemetryData, Any] | None:
         telemetry = read_run_telemetry(daemon)
         rows = telemetry.column("state") == telemetry.header["codes"]["state"]["fault"]
-        return (telemetry, rows) if rows.any() else None
+        return (telemetry, rows) if rows.sum() >= 10 else None
 
     telemetry, faulted_rows = wait_for(fault_rows, 30.0, "fault rows in the telemetry")
     assert np.all(telemetry.column("u")[faulted_rows] == 0.0)
+    measured = telemetry.column("x_meas_m")[faulted_rows]
+    valid = measured[np.isfinite(measured)]
+    assert np.all(np.abs(valid - hold_m) < 0.1e-3), "a garbage frame became a position"
     # the cause gone, a reset clears the fault
     rig.request("encoder_faults", clear=True)
     wait_for(lambda: daemon.status()["encoder"]["ok"], 30.0, "valid encoder samples")
     daemon.command("reset")
     assert daemon.wait_state("disabled")["fault"] is None
-    record_result("foreign_and_garbage", foreign_sent=sent,
-                  foreign_counted=after["valve"]["unknown_frames"] - unknown_before,
+    record_result("foreign_and_garbage", foreign_sent=sent, foreign_counted=foreign_counted,
                   garbage_detected_within_s=detected_s,
-                  rod_moved_m=rig_now["position_m"] - rod_before_m,
-                  frames_bad=faulted["encoder"]["frames_bad"])
+                  frames_bad=faulted["encoder"]["frames_bad"],
+                  rod_velocity_in_fault_m_per_s=rig_now["velocity_m_per_s"],
+                  hold_error_after_burst_m=after["following_error_m"])
 
 
 def test_daemon_killed_valve_goes_fail_safe_by_itself(rig: Rig, start_daemon: Any) -> None:
