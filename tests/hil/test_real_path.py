@@ -165,12 +165,12 @@ def test_enable_move_50mm_and_hold_is_tracked(tracked_run: TrackedRun) -> None:
     t_moving = data.column("t_s")[moving]
     assert t_moving[-1] - t_moving[0] == pytest.approx(MOVE_M / MOVE_SPEED_M_PER_S, rel=0.05)
     x_d = data.column("x_d_m")[moving]
-    assert x_d[0] == pytest.approx(run.start_m, abs=1e-3)
-    assert x_d[-1] == pytest.approx(run.target_m, abs=1e-3)
+    assert x_d[0] == pytest.approx(run.start_m, abs=0.1e-3)
+    assert x_d[-1] == pytest.approx(run.target_m, abs=0.1e-3)
     e = data.column("e_m")[moving]
     max_abs_e = float(np.max(np.abs(e)))
-    # the bound is the daemon's own following-error limit at this speed (it would
-    # have faulted above it); the measured figures go to the results file
+    # the log's per-move figure is the telemetry's (the measured figures also go to the
+    # results file)
     assert max_abs_e == pytest.approx(move["max_abs_error_m"], rel=1e-6, abs=1e-9)
     # bounds for PID at 50 ms on this plant, about twice what was measured in the VM
     # (max 0.26 mm, final 0.08 mm, the rod 4 um from the target after the hold)
@@ -228,10 +228,9 @@ def test_bus_capture_matches_what_the_daemon_claims(tracked_run: TrackedRun) -> 
     commands = [d[0] for d in nmt]
     assert commands[-2:] == [NMT_START, NMT_STOP], commands
     assert set(commands[:-2]) == {NMT_PRE_OPERATIONAL}, commands
-    start_at = next(m.timestamp for m in frames if bytes(m.data) == bytes([NMT_START, 32])
-                    and m.arbitration_id == COB_NMT)
-    stop_at = next(m.timestamp for m in frames if bytes(m.data) == bytes([NMT_STOP, 32])
-                   and m.arbitration_id == COB_NMT)
+    start_at, stop_at = (next(m.timestamp for m in frames if m.arbitration_id == COB_NMT
+                              and bytes(m.data) == bytes([command, VALVE_NODE_ID]))
+                         for command in (NMT_START, NMT_STOP))
     # setpoint PDOs: one per cycle (and the stop sequence's safe + disabled), each
     # followed by a SYNC; their spacing is the loop's, as its telemetry says
     rpdo = [m for m in frames if m.arbitration_id == COB_RPDO1]
