@@ -167,18 +167,29 @@ class AccessPolicy:
         return name in self.members
 
 
-class CommandServer:
-    """Accepts connections on ``path`` and answers each request line via ``handler``."""
+Answer = Callable[[bytes], dict[str, Any]]
+"""One request line in, one response object out (errors are responses, not exceptions)."""
 
-    def __init__(self, path: Path, handler: Handler, *, group: str | None = None,
-                 mode: int = 0o660, max_request_bytes: int = MAX_REQUEST_BYTES,
+
+class JsonLineServer:
+    """A Unix stream socket answering JSON lines: one thread, one thread per connection.
+
+    The socket file gets ``mode`` (and the policy's group); every connection's peer
+    credentials are checked against ``policy``; a line longer than
+    ``max_request_bytes`` and requests beyond ``max_requests_per_s`` per connection
+    are refused with an answer, then the connection is closed gracefully.
+    """
+
+    def __init__(self, path: Path, answer: Answer, *, mode: int = 0o660,
+                 policy: AccessPolicy | None = None,
+                 max_request_bytes: int = MAX_REQUEST_BYTES,
                  max_requests_per_s: float = MAX_REQUESTS_PER_S,
-                 policy: AccessPolicy | None = None) -> None:
+                 name: str = "asmcd-socket") -> None:
         self.path = path
-        self.handler = handler
+        self.answer = answer
         self.max_request_bytes = max_request_bytes
         self.max_requests_per_s = max_requests_per_s
-        self.policy = policy or AccessPolicy(group)
+        self.policy = policy or AccessPolicy(None)
         self.refused = 0
         self.errors = 0
         with contextlib.suppress(FileNotFoundError):
@@ -191,7 +202,7 @@ class CommandServer:
         self._sock.listen(8)
         self._sock.settimeout(0.2)
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="asmcd-commands", daemon=True)
+        self._thread = threading.Thread(target=self._serve, name=name, daemon=True)
 
     def start(self) -> None:
         self._thread.start()
@@ -216,7 +227,7 @@ class CommandServer:
                 self.errors += 1
                 continue
             threading.Thread(target=self._connection, args=(conn,), daemon=True,
-                             name="asmcd-command-conn").start()
+                             name=f"{self._thread.name}-conn").start()
 
     def _reply(self, conn: socket.socket, response: dict[str, Any]) -> None:
         conn.sendall(json.dumps(response, default=_jsonable).encode() + b"\n")
@@ -260,16 +271,31 @@ class CommandServer:
                                                f"{self.max_requests_per_s:g} requests per s"})
                             continue
                         tokens -= 1.0
-                        self._reply(conn, self._answer(line))
+                        if len(line) > self.max_request_bytes:
+                            self._refuse(conn, f"request longer than {self.max_request_bytes} "
+                                               "bytes")
+                            return
+                        self._reply(conn, self.answer(line))
                     if len(buffer) > self.max_request_bytes:
                         self._refuse(conn, f"request longer than {self.max_request_bytes} bytes")
                         return
             except OSError:
                 self.errors += 1
 
+
+class CommandServer(JsonLineServer):
+    """The daemon's command socket: validated requests (:func:`parse_request`) to ``handler``."""
+
+    def __init__(self, path: Path, handler: Handler, *, group: str | None = None,
+                 mode: int = 0o660, max_request_bytes: int = MAX_REQUEST_BYTES,
+                 max_requests_per_s: float = MAX_REQUESTS_PER_S,
+                 policy: AccessPolicy | None = None) -> None:
+        self.handler = handler
+        super().__init__(path, self._answer, mode=mode, policy=policy or AccessPolicy(group),
+                         max_request_bytes=max_request_bytes,
+                         max_requests_per_s=max_requests_per_s, name="asmcd-commands")
+
     def _answer(self, line: bytes) -> dict[str, Any]:
-        if len(line) > self.max_request_bytes:
-            return {"ok": False, "error": f"request longer than {self.max_request_bytes} bytes"}
         try:
             request = parse_request(line)
             return {"ok": True, "result": self.handler(request)}

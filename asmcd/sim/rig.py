@@ -31,8 +31,6 @@ import dataclasses
 import itertools
 import json
 import math
-import os
-import socket
 import threading
 from collections import deque
 from collections.abc import Iterator, Mapping
@@ -42,6 +40,7 @@ from typing import Any
 import can
 
 from asmcd.clock import MonotonicClock, VirtualClock
+from asmcd.commands import JsonLineServer
 from asmcd.errors import SimulationError
 from asmcd.loop import FixedPeriodLoop, Tick
 from asmcd.sim.plant import Plant
@@ -225,7 +224,7 @@ class RealtimeRig:
         self._bus.shutdown()
 
 
-class RigControlServer:
+class RigControlServer(JsonLineServer):
     """A Unix stream socket speaking JSON lines, to observe the rig and inject faults.
 
     One request object per line, one answer per line::
@@ -240,28 +239,8 @@ class RigControlServer:
     """
 
     def __init__(self, path: Path, rig: RealtimeRig) -> None:
-        self.path = path
         self.rig = rig
-        with contextlib.suppress(FileNotFoundError):
-            path.unlink()
-        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
-        self._sock.bind(str(path))
-        os.chmod(path, 0o600)
-        self._sock.listen(4)
-        self._sock.settimeout(0.2)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="rig-control", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
-        self._sock.close()
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
+        super().__init__(path, self.answer, mode=0o600, name="rig-control")
 
     def answer(self, line: bytes) -> dict[str, Any]:
         """The answer to one request line (errors are answers too, never exceptions)."""
@@ -281,37 +260,4 @@ class RigControlServer:
             return {"ok": False, "error": str(err)}
         return {"ok": False, "error": f"unknown command {cmd!r}; known: status, encoder_faults"}
 
-    def _serve(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._sock.accept()
-            except TimeoutError:
-                continue
-            except OSError:
-                if self._stop.is_set():
-                    return
-                continue
-            with conn:
-                self._connection(conn)
 
-    def _connection(self, conn: socket.socket) -> None:
-        conn.settimeout(5.0)
-        buffer = b""
-        try:
-            while not self._stop.is_set():
-                chunk = conn.recv(4096)
-                if not chunk:
-                    return
-                buffer += chunk
-                while b"\n" in buffer:
-                    line, buffer = buffer.split(b"\n", 1)
-                    conn.sendall(json.dumps(self.answer(line), default=_jsonable).encode()
-                                 + b"\n")
-                if len(buffer) > 65536:
-                    return
-        except OSError:
-            return
-
-
-def _jsonable(value: Any) -> Any:
-    return None if isinstance(value, float) and not math.isfinite(value) else str(value)
