@@ -49,8 +49,6 @@ from typing import Any
 
 import pytest
 
-from asmcd.commands import CommandError, send_command
-
 REPO = Path(__file__).resolve().parents[2]
 CHANNEL = os.environ.get("ASMCD_HIL_CHANNEL", "vcan0")
 REQUIRE = os.environ.get("ASMCD_HIL_REQUIRE") == "1"
@@ -215,11 +213,20 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float, what: str,
 
 
 def _request(path: Path, request: Mapping[str, Any], timeout_s: float = 30.0) -> Any:
-    """One JSON-lines request to the daemon's or the rig's socket; a refusal fails the test."""
-    try:
-        return send_command(path, request, timeout_s)
-    except CommandError as err:
-        raise AssertionError(f"refused: {err}") from err
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.settimeout(timeout_s)
+        sock.connect(str(path))
+        sock.sendall(json.dumps(request).encode() + b"\n")
+        buffer = b""
+        while b"\n" not in buffer:
+            chunk = sock.recv(65536)
+            if not chunk:
+                break
+            buffer += chunk
+    answer = json.loads(buffer.split(b"\n", 1)[0])
+    if not answer.get("ok"):
+        raise AssertionError(f"refused: {answer.get('error')}")
+    return answer["result"]
 
 
 class Rig:
