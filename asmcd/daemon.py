@@ -72,6 +72,8 @@ class ControlCycle:
         self.valve = valve
         self.axis = axis
         self.recorder: CycleRecorder = recorder or _NoRecorder()
+        self.gc_hold: realtime.GcHold | None = None
+        """Set by the daemon when ``loop.realtime.freeze_gc`` asks for it."""
         self.sample: EncoderSample | None = None
         self.valve_status: ValveStatus | None = None
         self.valve_error: str | None = None
@@ -98,6 +100,8 @@ class ControlCycle:
         self.valve_status = status
         axis = self.axis
         axis.cycle(now_s, sample, status, tick.overrun_fault)
+        if self.gc_hold is not None:
+            self.gc_hold.update(axis.state.enabled)
         try:
             if axis.valve_reset_requested:
                 self.valve.reset_fault(now_s)
@@ -244,6 +248,8 @@ class Daemon:
         """Bring the valve up (blocking) and apply the real-time settings."""
         self.valve.start(self.clock.now_s())
         self.realtime_results = realtime.apply(self.config.loop.realtime)
+        if self.config.loop.realtime.freeze_gc:
+            self.cycle.gc_hold = realtime.GcHold()
         for result in self.realtime_results:
             (log.info if result.ok else log.warning)(
                 "realtime_step", step=result.step, ok=result.ok, detail=result.detail)
@@ -283,8 +289,8 @@ class Daemon:
             log.error("valve_stop_failed", error=str(err))
         if self.axis.state is not AxisState.STARTING:
             self.save_estimates()
-        if self.config.loop.realtime.freeze_gc:
-            realtime.release_gc()
+        if self.cycle.gc_hold is not None:
+            self.cycle.gc_hold.release()
         self.valve.close()
         self.encoder.close()
 

@@ -63,14 +63,36 @@ def _lock_memory() -> StepResult:
     return StepResult("mlockall", True, "current and future pages locked")
 
 
-def _freeze_gc() -> StepResult:
-    # Objects alive now are moved out of the collector's reach; automatic collection
-    # stops so no generation-2 pass can stall a cycle. The daemon re-enables it when
-    # the axis is disabled (see release()).
-    gc.collect()
-    gc.freeze()
-    gc.disable()
-    return StepResult("gc", True, f"collector frozen ({gc.get_freeze_count()} objects) and off")
+class GcHold:
+    """Keeps the garbage collector out of the loop while the axis is enabled.
+
+    On enable the objects alive then are frozen out of the collector's reach and
+    automatic collection stops, so no generation-2 pass can stall a cycle while the
+    valve is commanded; on disable collection resumes (a long-running daemon must
+    not accumulate cyclic garbage). :meth:`update` is called every cycle and does
+    nothing unless the enabled state changed.
+    """
+
+    __slots__ = ("active", "transitions")
+
+    def __init__(self) -> None:
+        self.active = False
+        self.transitions = 0
+
+    def update(self, axis_enabled: bool) -> None:
+        if axis_enabled is self.active:
+            return
+        self.active = axis_enabled
+        self.transitions += 1
+        if axis_enabled:
+            gc.freeze()
+            gc.disable()
+        else:
+            gc.unfreeze()
+            gc.enable()
+
+    def release(self) -> None:
+        self.update(False)
 
 
 def apply(settings: RealtimeSettings) -> list[StepResult]:
@@ -83,11 +105,6 @@ def apply(settings: RealtimeSettings) -> list[StepResult]:
     if settings.lock_memory:
         results.append(_lock_memory())
     if settings.freeze_gc:
-        results.append(_freeze_gc())
+        results.append(StepResult("gc", True, "collector frozen and off while the axis is "
+                                              "enabled"))
     return results
-
-
-def release_gc() -> None:
-    """Give the collector back (the axis is disabled: pauses no longer matter)."""
-    gc.unfreeze()
-    gc.enable()

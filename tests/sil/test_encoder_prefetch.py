@@ -49,3 +49,4 @@ def test_configured_lead_wins_and_zero_switches_it_off() -> None:
             assert encoder_lead_s(config, stack.encoder) == expected
     finally:
         stack.close()
+

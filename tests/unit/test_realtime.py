@@ -31,11 +31,24 @@ def test_impossible_affinity_is_reported_not_raised() -> None:
     assert "4096" in result.detail
 
 
-def test_gc_freeze_disables_collection_until_released() -> None:
+def test_gc_hold_switches_collection_off_only_while_enabled() -> None:
+    hold = realtime.GcHold()
     try:
-        (result,) = realtime.apply(realtime.RealtimeSettings(freeze_gc=True))
-        assert result.ok
+        hold.update(False)
+        assert gc.isenabled() and hold.transitions == 0
+        hold.update(True)
         assert not gc.isenabled()
+        assert gc.get_freeze_count() > 0
+        hold.update(True)
+        assert hold.transitions == 1
+        hold.update(False)
+        assert gc.isenabled() and gc.get_freeze_count() == 0
     finally:
-        realtime.release_gc()
+        hold.release()
+    assert gc.isenabled()
+
+
+def test_gc_step_is_reported() -> None:
+    (result,) = realtime.apply(realtime.RealtimeSettings(freeze_gc=True))
+    assert result.ok and "enabled" in result.detail
     assert gc.isenabled()
