@@ -21,7 +21,6 @@ import json
 import math
 import os
 import signal
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -316,7 +315,11 @@ class Daemon:
 
 
 def run_until_stopped(daemon: Daemon, ready: Callable[[], None] | None = None) -> None:
-    """The service's main: start, signal handlers, loop, controlled stop."""
+    """The bare daemon's main (no shell): signal handlers, start, loop, controlled stop.
+
+    ``asmcd run`` goes through :meth:`asmcd.service.Service.run`, which adds the shell
+    around the same sequence and the same signal handlers.
+    """
     daemon.install_signal_handlers()
     daemon.start()
     if ready is not None:
@@ -325,10 +328,3 @@ def run_until_stopped(daemon: Daemon, ready: Callable[[], None] | None = None) -
         daemon.run()
     finally:
         daemon.shutdown()
-
-
-def run_in_thread(daemon: Daemon) -> threading.Thread:
-    """Run the loop in a background thread (tests with a real clock)."""
-    thread = threading.Thread(target=daemon.run, name="asmcd-loop", daemon=True)
-    thread.start()
-    return thread

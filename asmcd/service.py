@@ -176,16 +176,14 @@ class Service:
     # --- lifecycle (main thread) ---------------------------------------------------------
 
     def install_signal_handlers(self) -> None:
-        def stop(signum: int, frame: FrameType | None) -> None:
-            self.daemon.request_stop()
+        """The daemon's SIGTERM/SIGINT (end the loop); SIGHUP reopens log and telemetry."""
+        self.daemon.install_signal_handlers()
 
         def reopen(signum: int, frame: FrameType | None) -> None:
             logs.reopen()
             if self.telemetry is not None:
                 self.telemetry.request_reopen()
 
-        signal.signal(signal.SIGTERM, stop)
-        signal.signal(signal.SIGINT, stop)
         signal.signal(signal.SIGHUP, reopen)
 
     def start(self, *, housekeeping_thread: bool = True) -> None:

@@ -174,3 +174,28 @@ def test_commands_over_the_socket_drive_the_axis(tmp_path: Path) -> None:
             loop.join(timeout=30.0)
         stack.close()
     assert stack.daemon.axis.state is AxisState.DISABLED
+
+
+def test_signals_reach_the_service_sighup_reopens_sigterm_stops(tmp_path: Path) -> None:
+    import signal
+
+    stack = Stack(tmp_path)
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT,
+                                                       signal.SIGHUP)}
+    try:
+        stack.start(housekeeping_thread=False)
+        stack.service.install_signal_handlers()
+        telemetry = stack.service.telemetry
+        assert telemetry is not None
+        opened = telemetry.stats()["files_opened"]
+        os.kill(os.getpid(), signal.SIGHUP)
+        telemetry.writer.step()             # what the writer thread does at its next flush
+        assert telemetry.stats()["files_opened"] == opened + 1   # closed and opened anew
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stack.daemon.cycle.stop_requested
+        stack.daemon.run(start_s=stack.clock.now_s())   # returns at once: stop requested
+        assert stack.daemon.loop.cycles == 0
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        stack.close()
