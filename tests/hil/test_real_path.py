@@ -172,10 +172,13 @@ def test_enable_move_50mm_and_hold_is_tracked(tracked_run: TrackedRun) -> None:
     # the log's per-move figure is the telemetry's (the measured figures also go to the
     # results file)
     assert max_abs_e == pytest.approx(move["max_abs_error_m"], rel=1e-6, abs=1e-9)
-    # bound for PID at 50 ms on this plant, about twice the 0.26-0.27 mm measured in four
-    # VM runs; the error at the profile's last cycle (0.07-0.21 mm measured) varies with
-    # the cycle timing and is not bounded apart: the hold above is what must settle
-    assert max_abs_e < 0.5e-3
+    # Bound for PID at 50 ms on this plant under software emulation. Measured: 0.25-0.27 mm
+    # in most VM runs, 0.62 mm in one CI run where the guest's cycles ran late (exec up to
+    # 36 ms of the 50 ms period): in the VM this figure depends on scheduling, so the gate
+    # is 1 mm (well inside the axis's own 2 mm following-error envelope at this speed) and
+    # the figure itself goes to the results file. The error at the profile's last cycle
+    # varies with the cycle timing and is not bounded apart: the hold above must settle.
+    assert max_abs_e < 1.0e-3
     record_result("tracking", period_s=run.daemon.period_s, max_abs_error_m=max_abs_e,
                   rms_error_m=move["rms_error_m"], final_error_m=move["final_error_m"],
                   true_position_error_after_hold_m=run.rig_after_hold["position_m"]
